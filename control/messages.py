@@ -1,0 +1,77 @@
+"""The small message types that cross package boundaries.
+
+This is a leaf module: it imports only numpy and the standard library, and every
+package (``drivers``, ``control``, ``firmware_host``) may import it. Units are SI
+(m, s, rad, m/s) and frames follow REP 103 (x forward, y left, z up; angles
+counter-clockwise from x). Times are seconds on the process's monotonic clock
+(``anyio.current_time()``) unless a name says otherwise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Drive:
+    """An Ackermann drive command in SI units.
+
+    ``speed`` is the longitudinal speed in m/s (negative is reverse) and
+    ``steering`` the front-wheel steering angle in rad (positive turns left,
+    REP 103).
+    """
+
+    speed: float = 0.0
+    steering: float = 0.0
+
+    @property
+    def is_zero(self) -> bool:
+        """True when the command asks for zero speed."""
+        return self.speed == 0.0
+
+
+ZERO_DRIVE = Drive(0.0, 0.0)
+
+
+@dataclass(frozen=True, eq=False)
+class LaserScan:
+    """A 2-D scan in the robot frame, with uniform angular bins.
+
+    Bin ``i`` is centred at ``angle_min + i * angle_increment`` (rad, robot
+    frame, counter-clockwise from the robot's x axis, in [-pi, pi)). A bin with
+    no return is ``inf``. The three times place the scan on the process clock:
+
+    - ``stamp``: the time of the newest point used;
+    - ``oldest``: the time of the oldest point used (for data age);
+    - ``received``: when the last UDP packet that completed it arrived (for
+      latency).
+    """
+
+    angle_min: float
+    angle_increment: float
+    ranges: FloatArray
+    stamp: float
+    oldest: float
+    received: float
+    range_min: float = 0.0
+    range_max: float = float("inf")
+    seq: int = 0
+    sector: str | None = field(default=None)
+
+    @property
+    def angles(self) -> FloatArray:
+        """The centre angle of every bin (rad, robot frame)."""
+        return self.angle_min + self.angle_increment * np.arange(self.ranges.size, dtype=np.float64)
+
+    @property
+    def angle_max(self) -> float:
+        """The centre angle of the last bin (rad)."""
+        return self.angle_min + self.angle_increment * max(self.ranges.size - 1, 0)
+
+    def __len__(self) -> int:
+        return int(self.ranges.size)

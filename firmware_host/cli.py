@@ -1,0 +1,65 @@
+"""The ``racecar`` command line.
+
+Each subcommand lives in its own module that defines ``add_arguments(parser)``
+and ``run(args) -> int``; this module only builds the parser and dispatches.
+Command modules keep their heavy imports inside ``run`` so that ``--help``
+stays fast. Exit codes: 0 success, 1 runtime failure, 2 bad usage or config.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from firmware_host import __version__
+
+# name -> (module, one-line help). Order is the order in ``racecar --help``.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "config": ("firmware_host.config_cli", "print the default config or check a config file"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The full argument parser, with every subcommand registered."""
+    parser = argparse.ArgumentParser(
+        prog="racecar",
+        description=(
+            "Runtime for MIT RACECAR / F1TENTH cars: Velodyne LIDAR, VESC, joystick, "
+            "wall follower, safety controller and a priority arbiter, in one process."
+        ),
+        epilog="Run 'racecar COMMAND --help' for a command's options.",
+    )
+    parser.add_argument("--version", action="version", version=f"racecar {__version__}")
+    parser.add_argument(
+        "--log-level",
+        choices=("debug", "info", "warning", "error"),
+        default=None,
+        help="override logging.level from the config",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module_name, help_text) in COMMANDS.items():
+        module = importlib.import_module(module_name)
+        p = sub.add_parser(name, help=help_text, description=module.__doc__)
+        module.add_arguments(p)
+        p.set_defaults(_module=module)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``racecar`` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    try:
+        result: int = args._module.run(args)
+    except KeyboardInterrupt:
+        return 130
+    return result
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,62 @@
+"""structlog configuration, done once per process.
+
+On a TTY the output is readable and coloured; otherwise (under systemd, where
+journald stamps each line) it is one JSON object per line on stdout. Every line
+carries the level and the event name; the hot paths log one summary a second
+rather than per packet, because each call is a locked write to stdout.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import sys
+from typing import Any, TextIO
+
+import structlog
+
+_LEVELS = {
+    "debug": logging.DEBUG,
+    "info": logging.INFO,
+    "warning": logging.WARNING,
+    "error": logging.ERROR,
+}
+
+
+def configure_logging(level: str = "info", fmt: str = "auto", stream: TextIO | None = None) -> None:
+    """Configure structlog for the process.
+
+    ``fmt`` is ``"json"``, ``"console"`` or ``"auto"`` (console when ``stream``
+    is a TTY). ``level`` is one of debug, info, warning, error.
+    """
+    if level not in _LEVELS:
+        raise ValueError(f"log level must be one of {', '.join(_LEVELS)}, got {level!r}")
+    out = stream if stream is not None else sys.stdout
+    use_console = fmt == "console" or (fmt == "auto" and out.isatty())
+    processors: list[Any] = [
+        structlog.contextvars.merge_contextvars,
+        structlog.processors.add_log_level,
+    ]
+    if use_console:
+        processors += [
+            structlog.processors.TimeStamper(fmt="%H:%M:%S.%f", utc=False),
+            structlog.dev.ConsoleRenderer(colors=out.isatty()),
+        ]
+    else:
+        processors += [
+            structlog.processors.format_exc_info,
+            structlog.processors.JSONRenderer(),
+        ]
+    structlog.configure(
+        processors=processors,
+        wrapper_class=structlog.make_filtering_bound_logger(_LEVELS[level]),
+        logger_factory=structlog.PrintLoggerFactory(out),
+        cache_logger_on_first_use=False,
+    )
+
+
+def flush_logs() -> None:
+    """Flush stdout and stderr; called on every exit path."""
+    for s in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):
+            s.flush()

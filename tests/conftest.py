@@ -1,0 +1,26 @@
+"""Shared fixtures: the anyio backend, and where the real captures and maps live."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+TEST_DATA = REPO / "tests" / "data"
+SHARED_DATA = REPO.parent / "shared" / "data"
+
+
+@pytest.fixture
+def anyio_backend() -> str:
+    # The runtime runs on asyncio; trio-specific tests request "trio" explicitly.
+    return "asyncio"
+
+
+def find_data(relative: str) -> Path:
+    """A data file from tests/data (shipped) or ../shared/data; skip naming the file if neither has it."""
+    for base in (TEST_DATA, SHARED_DATA):
+        p = base / relative
+        if p.exists():
+            return p
+    pytest.skip(f"test data {relative} not found in {TEST_DATA} or {SHARED_DATA}")
