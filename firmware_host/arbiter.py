@@ -219,6 +219,11 @@ class Arbiter:
             inp.drive = None
         log.info("arbiter.gate", input=name, enabled=enabled, reason=reason, t=round(now, 4))
 
+    def live_command(self, name: str, now: float) -> Drive | None:
+        """Input ``name``'s command if it is live at ``now``, else None."""
+        inp = self._inputs[name]
+        return inp.drive if inp.live(now) else None
+
     def gate(self, name: str) -> bool:
         """Whether input ``name``'s gate is open."""
         return self._inputs[name].enabled

@@ -207,6 +207,8 @@ class FollowerConfig:
         choices=("none", "steering", "curvature"),
     )
     min_speed: float = setting(0.5, "m/s, the speed schedule's floor", min=0.0, max=10.0)
+    wheelbase: float = setting(0.325, "m, for the 'curvature' schedule (kappa = tan(steer)/L)", min=0.05, max=2.0)
+    lateral_accel: float = setting(2.0, "m/s^2 allowed by the 'curvature' schedule", min=0.1, max=20.0)
 
 
 @dataclass(frozen=True)
@@ -219,6 +221,7 @@ class SafetyConfig:
     )
     front_offset: float = setting(0.25, "m from the LIDAR to the front bumper", min=0.0, max=2.0)
     half_width: float = setting(0.15, "m, half the car's width", min=0.0, max=1.0)
+    corridor_margin: float = setting(0.05, "m added to half_width for the swept corridor", min=0.0, max=1.0)
     brake_decel: float = setting(4.0, "m/s^2 the car can brake at", min=0.5, max=20.0)
     latency: float = setting(0.1, "s from a scan to braking", min=0.0, max=2.0)
     margin: float = setting(0.25, "m kept free in front of the bumper", min=0.0, max=5.0)

@@ -1,0 +1,208 @@
+"""Sector slicing and clean-up of a robot-frame ``LaserScan``.
+
+The wall follower looks at a sector on the side it follows: ``sector_deg`` (120 by
+default) starting at the side's perpendicular and sweeping toward the front, so the
+left sector is [-30 deg, +90 deg] and the right one [-90 deg, +30 deg]. The front part
+is there on purpose: near a corner the fitted line turns gradually from the side wall
+to the front wall, which is how the car takes sharp corners (the lab report, 2.1.1.1).
+The safety controller looks at a cone straight ahead (``front_cone_angles``).
+
+Clean-up, in order:
+
+1. Drop bins that are not finite, zero or negative, below ``scan.range_min`` or above
+   ``min(scan.range_max, FilterParams.range_cap)``. The cap keeps every later sum of
+   squares finite even for a scan whose ``range_max`` is ``inf``; no LIDAR on a car
+   returns kilometres.
+2. Drop outliers: ranges farther than ``outlier_k * MAD`` from the sector's median
+   range, with MAD the (unscaled) median absolute deviation, floored at ``mad_floor``
+   so a sector of nearly equal ranges does not reject millimetre noise.
+   ``outlier_k <= 0`` disables this step (the safety controller's default, because a
+   small near object *is* an outlier against the far background it stands in front of).
+3. Convert to robot-frame ``x = r cos(theta)``, ``y = r sin(theta)``.
+
+Fewer than ``min_points`` kept points is "no estimate"; ``ScanFilter`` counts those.
+Everything here is O(n) numpy on the bins of one scan.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from control.messages import FloatArray, LaserScan
+
+Side = Literal["left", "right"]
+BoolArray = npt.NDArray[np.bool_]
+
+_EMPTY = np.zeros(0, dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class FilterParams:
+    """Clean-up settings (``[follower]`` keys ``sector_deg``, ``outlier_k``, ``min_points``)."""
+
+    sector_deg: float = 120.0
+    outlier_k: float = 3.0
+    min_points: int = 8
+    mad_floor: float = 0.02  # m; below this the spread is sensor noise, not structure
+    range_cap: float = 1000.0  # m; hard upper bound whatever the scan's range_max says
+
+
+def side_sector_angles(side: Side, sector_deg: float = 120.0) -> tuple[float, float]:
+    """The follower's sector ``(lo, hi)`` in rad, robot frame, for ``side``.
+
+    The sector starts at the side's perpendicular (+90 deg left, -90 deg right) and is
+    ``sector_deg`` wide toward the front: left [90 - w, 90], right [-90, -90 + w].
+    """
+    w = math.radians(sector_deg)
+    if side == "left":
+        return (math.pi / 2 - w, math.pi / 2)
+    if side == "right":
+        return (-math.pi / 2, -math.pi / 2 + w)
+    raise ValueError(f"side must be 'left' or 'right', got {side!r}")
+
+
+def front_cone_angles(cone_deg: float = 40.0) -> tuple[float, float]:
+    """The safety cone ``(lo, hi)`` in rad: ``cone_deg`` full width centred straight ahead."""
+    half = math.radians(cone_deg) / 2.0
+    return (-half, half)
+
+
+def _wrap(a: FloatArray) -> FloatArray:
+    """Angles wrapped to [-pi, pi)."""
+    wrapped: FloatArray = (a + np.pi) % (2.0 * np.pi) - np.pi
+    return wrapped
+
+
+@dataclass(frozen=True, eq=False)
+class SectorPoints:
+    """The kept points of one sector of one scan, robot frame.
+
+    ``n_bins`` bins fell in the sector, ``n_invalid`` of them were dropped as invalid
+    (non-finite, zero, out of range) and ``n_outliers`` as outliers; ``ranges``,
+    ``angles``, ``x`` and ``y`` hold the rest, in bin order.
+    """
+
+    ranges: FloatArray
+    angles: FloatArray
+    x: FloatArray
+    y: FloatArray
+    n_bins: int
+    n_invalid: int
+    n_outliers: int
+    stamp: float
+
+    @property
+    def n(self) -> int:
+        """The number of kept points."""
+        return int(self.ranges.size)
+
+
+def slice_sector(scan: LaserScan, lo: float, hi: float) -> tuple[FloatArray, FloatArray]:
+    """The raw ``(ranges, angles)`` of the bins whose centre lies in [lo, hi] (rad).
+
+    The test is on the wrapped angular offset from the sector's centre, so a scan in any
+    angular convention (and a sector crossing +-pi) is handled.
+    """
+    n = scan.ranges.size
+    if n == 0 or hi < lo:
+        return _EMPTY, _EMPTY
+    centre = 0.5 * (lo + hi)
+    half = 0.5 * (hi - lo) + 1e-9  # inclusive edges despite float round-off
+    angles = scan.angle_min + scan.angle_increment * np.arange(n, dtype=np.float64)
+    mask = np.abs(_wrap(angles - centre)) <= half
+    ranges = np.asarray(scan.ranges, dtype=np.float64)
+    return ranges[mask], angles[mask]
+
+
+def valid_mask(ranges: FloatArray, range_min: float, range_max: float) -> BoolArray:
+    """Bins with a usable return: finite, > 0 and within [range_min, range_max]."""
+    with np.errstate(invalid="ignore"):
+        m: BoolArray = np.isfinite(ranges) & (ranges > 0.0) & (ranges >= range_min)
+        m &= ranges <= range_max
+    return m
+
+
+def mad_inliers(ranges: FloatArray, k: float, floor: float) -> BoolArray:
+    """Ranges within ``k * max(MAD, floor)`` of their median; all True when ``k <= 0``."""
+    if k <= 0.0 or ranges.size == 0:
+        return np.ones(ranges.size, dtype=bool)
+    med = float(np.median(ranges))
+    dev = np.abs(ranges - med)
+    mad = max(float(np.median(dev)), floor)
+    keep: BoolArray = dev <= k * mad
+    return keep
+
+
+def extract_points(scan: LaserScan, lo: float, hi: float, params: FilterParams) -> SectorPoints:
+    """Slice ``scan`` to [lo, hi], clean it up and convert the kept bins to x, y.
+
+    Pure; never raises on bad data (an all-garbage sector gives zero points).
+    """
+    ranges, angles = slice_sector(scan, lo, hi)
+    n_bins = int(ranges.size)
+    rmax = min(float(scan.range_max), params.range_cap)
+    rmin = float(scan.range_min) if math.isfinite(scan.range_min) else 0.0
+    ok = valid_mask(ranges, rmin, rmax)
+    ranges, angles = ranges[ok], angles[ok]
+    n_valid = int(ranges.size)
+    keep = mad_inliers(ranges, params.outlier_k, params.mad_floor)
+    ranges, angles = ranges[keep], angles[keep]
+    return SectorPoints(
+        ranges=ranges,
+        angles=angles,
+        x=ranges * np.cos(angles),
+        y=ranges * np.sin(angles),
+        n_bins=n_bins,
+        n_invalid=n_bins - n_valid,
+        n_outliers=n_valid - int(ranges.size),
+        stamp=float(scan.stamp),
+    )
+
+
+class ScanFilter:
+    """A configured sector filter that counts what it drops.
+
+    ``__call__`` returns the kept points, or ``None`` ("no estimate") when fewer than
+    ``params.min_points`` are left; ``no_estimate`` counts those scans.
+    """
+
+    def __init__(self, lo: float, hi: float, params: FilterParams | None = None) -> None:
+        self.lo = lo
+        self.hi = hi
+        self.params = params or FilterParams()
+        self.scans = 0
+        self.no_estimate = 0
+        self.invalid_points = 0
+        self.outlier_points = 0
+
+    @classmethod
+    def for_side(cls, side: Side, params: FilterParams | None = None) -> ScanFilter:
+        """The follower's filter for ``side``, sector width from ``params.sector_deg``."""
+        p = params or FilterParams()
+        lo, hi = side_sector_angles(side, p.sector_deg)
+        return cls(lo, hi, p)
+
+    @property
+    def sector(self) -> tuple[float, float]:
+        """``(lo, hi)`` in rad, for registering the sector with the scan assembler."""
+        return (self.lo, self.hi)
+
+    def points(self, scan: LaserScan) -> SectorPoints:
+        """The kept points however few (counted like ``__call__``)."""
+        pts = extract_points(scan, self.lo, self.hi, self.params)
+        self.scans += 1
+        self.invalid_points += pts.n_invalid
+        self.outlier_points += pts.n_outliers
+        return pts
+
+    def __call__(self, scan: LaserScan) -> SectorPoints | None:
+        pts = self.points(scan)
+        if pts.n < max(self.params.min_points, 2):
+            self.no_estimate += 1
+            return None
+        return pts

@@ -1,0 +1,254 @@
+"""The safety controller: cone, wall filter, footprint, criteria, hysteresis, staleness."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+
+from control.follower import FollowerParams, WallFollower
+from control.messages import ZERO_DRIVE, LaserScan
+from control.safety import (
+    SafetyController,
+    SafetyParams,
+    SafetyReason,
+    SafetyState,
+    footprint_edge,
+    stop_distance,
+)
+
+from .synth import Segment, box, make_scan, rotated_wall, wall
+
+P = SafetyParams()  # front_offset 0.25, half_width 0.15, margin 0.25, a 4, latency 0.1
+DT = 0.05
+
+
+def _driving(params: SafetyParams = P, t0: float = 0.0) -> tuple[SafetyController, float]:
+    """A controller already in DRIVE (clear scans for hold_time), and the time reached."""
+    sc = SafetyController(params)
+    t = t0
+    clear = make_scan([wall(3.0), wall(-3.0)], stamp=t)
+    while sc.state is not SafetyState.DRIVE:
+        sc.update(_at(clear, t), None, t, 1.0, True, 1.0)
+        t += DT
+        assert t < t0 + 5.0
+    return sc, t
+
+
+def _at(scan: LaserScan, t: float) -> LaserScan:
+    return LaserScan(
+        scan.angle_min, scan.angle_increment, scan.ranges, t, t, t, scan.range_min, scan.range_max
+    )
+
+
+def _obstacle(
+    x: float, t: float, *, y: float = 0.0, extra: list[Segment] | None = None
+) -> LaserScan:
+    return make_scan(
+        [wall(3.0), wall(-3.0), *box(x, x + 0.2, y - 0.1, y + 0.1), *(extra or [])],
+        stamp=t,
+        range_min=0.4,
+    )
+
+
+def test_stop_distance_grows_with_speed() -> None:
+    assert stop_distance(0.0, P) == pytest.approx(0.25)
+    assert stop_distance(2.0, P) == pytest.approx(4 / 8 + 0.2 + 0.25)
+    speeds = np.linspace(0, 5, 30)
+    d = [stop_distance(float(v), P) for v in speeds]
+    assert all(b > a for a, b in itertools.pairwise(d))
+    assert stop_distance(-1.0, P) == stop_distance(0.0, P)
+
+
+def test_footprint_edge() -> None:
+    e = footprint_edge(np.array([0.0, math.pi / 2, -math.pi / 2, math.radians(20)]), 0.25, 0.15)
+    assert e[0] == pytest.approx(0.25)
+    assert e[1] == pytest.approx(0.15)
+    assert e[2] == pytest.approx(0.15)
+    assert e[3] == pytest.approx(0.25 / math.cos(math.radians(20)))
+
+
+def test_starts_in_stop_and_needs_hold_time_to_drive() -> None:
+    sc = SafetyController(P)
+    assert sc.state is SafetyState.STOP
+    assert sc.command() == ZERO_DRIVE
+    clear = make_scan([wall(3.0), wall(-3.0)])
+    s = sc.update(_at(clear, 0.0), None, 0.0, 0.0, True, 0.0)
+    assert s.state is SafetyState.STOP and s.reason is SafetyReason.HOLD
+    s = sc.update(_at(clear, 0.45), None, 0.45, 0.0, True, 0.0)
+    assert s.reason is SafetyReason.HOLD
+    s = sc.update(_at(clear, 0.5), None, 0.5, 0.0, True, 0.0)
+    assert s.state is SafetyState.DRIVE and s.reason is SafetyReason.CLEAR
+    assert sc.command() is None
+
+
+def test_stops_for_a_point_in_the_cone() -> None:
+    sc, t = _driving()
+    s = sc.update(_obstacle(0.6, t), None, t, 1.0, True, 1.0)
+    assert s.state is SafetyState.STOP and s.reason is SafetyReason.OBSTACLE
+    assert s.closest_range == pytest.approx(0.6, abs=0.01)
+    assert s.closest_angle == pytest.approx(0.0, abs=math.radians(1))
+    assert s.closest_clearance == pytest.approx(0.35, abs=0.01)
+    assert s.kept_x.size > 0 and np.all(np.abs(s.kept_y) <= 0.2 + 1e-9)
+    assert sc.stops == 1
+
+
+def test_ignores_a_far_object_and_one_beside_the_path() -> None:
+    sc, t = _driving()
+    assert sc.update(_obstacle(2.0, t), None, t, 1.0, True, 1.0).state is SafetyState.DRIVE
+    # In the cone (atan(0.45/1.2) < 20 deg) but outside the swept corridor.
+    s = sc.update(_obstacle(1.2, t + DT, y=0.45), None, t + DT, 1.0, True, 1.0)
+    assert s.state is SafetyState.DRIVE
+    assert s.n_cone > 0 and s.kept_x.size == 0
+
+
+def _wall_crossing(t: float) -> tuple[LaserScan, list[Segment]]:
+    # Following a right wall 0.4 m away while yawed 30 deg toward it: the wall crosses
+    # the corridor 0.45 m ahead of the bumper.
+    segs = [rotated_wall(-0.4, math.radians(-30.0))]
+    return make_scan(segs, stamp=t, range_min=0.4), segs
+
+
+def test_ignores_points_on_the_followed_wall() -> None:
+    sc, t = _driving()
+    scan, _ = _wall_crossing(t)
+    follower = WallFollower(FollowerParams(side="right", fit="lsq"))
+    assert follower.update(scan) is not None
+    line = follower.line
+    assert line is not None
+    with_line = sc.update(scan, line, t, 1.0, True, 1.0)
+    assert with_line.state is SafetyState.DRIVE
+    assert with_line.n_wall_dropped > 0
+    # Without the line the same wall is an obstacle.
+    bare = SafetyController(P)
+    bare.state = SafetyState.DRIVE
+    s = bare.update(scan, None, t, 1.0, True, 1.0)
+    assert s.state is SafetyState.STOP and s.reason is SafetyReason.OBSTACLE
+    # A line from long ago is not trusted.
+    old = SafetyController(P)
+    old.state = SafetyState.DRIVE
+    scan2 = _at(scan, t + 1.0)
+    assert old.update(scan2, line, t + 1.0, 1.0, True, 1.0).state is SafetyState.STOP
+
+
+def test_still_stops_for_an_object_in_front_of_the_followed_wall() -> None:
+    sc, t = _driving()
+    segs = [wall(-0.5), *box(0.6, 0.8, -0.1, 0.1)]
+    scan = make_scan(segs, stamp=t, range_min=0.4)
+    follower = WallFollower(FollowerParams(side="right"))
+    follower.update(scan)
+    s = sc.update(scan, follower.line, t, 1.0, True, 1.0)
+    assert s.state is SafetyState.STOP
+
+
+@pytest.mark.parametrize("side", [1.0, -1.0])
+def test_does_not_stop_for_a_wall_beside_it_during_a_turn(side: float) -> None:
+    sc, t = _driving()
+    # 0.3 m from a wall and turning away from it, fast, with no wall line at all.
+    for k in range(10):
+        yaw = -side * math.radians(3.0 * k)
+        scan = make_scan([rotated_wall(side * 0.3, yaw)], stamp=t, range_min=0.4)
+        s = sc.update(scan, None, t, 3.0, True, 3.0)
+        assert s.state is SafetyState.DRIVE, (k, s.reason)
+        t += DT
+
+
+def test_stays_stopped_while_an_object_flickers() -> None:
+    sc, t = _driving()
+    clear = make_scan([wall(3.0), wall(-3.0)])
+    states = []
+    for k in range(20):  # in for one scan, out for 0.3 s, ...
+        scan = _obstacle(0.6, t) if k % 7 == 0 else _at(clear, t)
+        states.append(sc.update(scan, None, t, 1.0, True, 1.0).state)
+        t += DT
+    assert all(s is SafetyState.STOP for s in states)
+    # Clear for hold_time: DRIVE again.
+    for _ in range(11):
+        s = sc.update(_at(clear, t), None, t, 0.0, True, 1.0)
+        t += DT
+    assert s.state is SafetyState.DRIVE
+
+
+def test_speed_decides_whether_a_point_is_too_close() -> None:
+    # Clearance 0.75 m: fine at 0.5 m/s (0.33 m), a stop at 2 m/s (0.95 m).
+    for v, expect in ((0.5, SafetyState.DRIVE), (2.0, SafetyState.STOP)):
+        sc, t = _driving()
+        s = sc.update(_obstacle(1.0, t), None, t, v, True, v)
+        assert s.state is expect
+        assert s.stop_distance == pytest.approx(stop_distance(v, P))
+
+
+def test_which_speed_is_used() -> None:
+    sc, t = _driving()
+    s = sc.update(_obstacle(1.0, t), None, t, 2.0, True, 0.5)  # fresh telemetry, braking
+    assert s.speed == 2.0 and s.is_stop
+    sc, t = _driving()
+    s = sc.update(_obstacle(1.0, t), None, t, 0.0, False, 2.0)  # stale telemetry
+    assert s.speed == 2.0 and s.is_stop
+    sc, t = _driving()
+    s = sc.update(_obstacle(1.0, t), None, t, 0.0, True, 2.0)  # speeding up: the max
+    assert s.speed == 2.0
+    lit = SafetyParams(speed_policy="measured")
+    sc, t = _driving(lit)
+    s = sc.update(_obstacle(1.0, t), None, t, 0.5, True, 2.0)
+    assert s.speed == 0.5 and s.state is SafetyState.DRIVE
+    sc, t = _driving()
+    s = sc.update(_obstacle(3.0, t), None, t, math.nan, False, math.nan)
+    assert s.is_stop and s.reason is SafetyReason.BAD_SPEED
+
+
+def test_ttc_criterion() -> None:
+    p = SafetyParams(margin=0.0, latency=0.0, brake_decel=20.0, ttc_threshold=0.4)
+    # Clearance 1.0 m: 3 m/s stops only 0.225 m out, but reaches the object in 0.33 s.
+    sc, t = _driving(p)
+    s = sc.update(_obstacle(1.25, t), None, t, 3.0, True, 3.0)
+    assert s.state is SafetyState.STOP and s.reason is SafetyReason.TTC
+    assert s.min_ttc == pytest.approx(1.0 / 3.0, abs=0.01)
+    sc, t = _driving(p)
+    s = sc.update(_obstacle(1.25, t), None, t, 2.0, True, 2.0)
+    assert s.state is SafetyState.DRIVE
+    assert s.min_ttc == pytest.approx(0.5, abs=0.01)
+
+
+def test_stale_or_missing_scan_means_stop() -> None:
+    sc, t = _driving()
+    clear = make_scan([wall(3.0), wall(-3.0)])
+    s = sc.update(_at(clear, t), None, t + 0.3, 1.0, True, 1.0)  # 0.3 s old
+    assert s.state is SafetyState.STOP and s.reason is SafetyReason.STALE_SCAN
+    sc, t = _driving()
+    assert sc.check_stale(t + 0.1).state is SafetyState.DRIVE
+    s = sc.check_stale(t + 0.5)
+    assert s.state is SafetyState.STOP and s.reason is SafetyReason.STALE_SCAN
+    sc, t = _driving()
+    s = sc.update(None, None, t, 1.0, True, 1.0)
+    assert s.is_stop
+    fresh = SafetyController(P)
+    assert fresh.check_stale(0.0).reason is SafetyReason.NO_SCAN
+    assert fresh.update(None, None, 0.0, 0.0, True, 0.0).reason is SafetyReason.NO_SCAN
+
+
+def test_recovers_from_stale_only_after_hold_time() -> None:
+    sc, t = _driving()
+    sc.check_stale(t + 1.0)
+    clear = make_scan([wall(3.0), wall(-3.0)])
+    t += 1.0
+    assert sc.update(_at(clear, t), None, t, 0.0, True, 0.0).reason is SafetyReason.HOLD
+    assert sc.update(_at(clear, t + 0.5), None, t + 0.5, 0.0, True, 0.0).state is SafetyState.DRIVE
+
+
+def test_an_object_that_vanishes_into_the_blind_zone_keeps_stop() -> None:
+    sc, t = _driving()
+    open_space = make_scan([], stamp=t, range_min=0.4)
+    s = sc.update(_obstacle(0.45, t), None, t, 0.5, True, 0.5)
+    assert s.is_stop and s.blind_latched
+    for _ in range(20):  # 1 s of nothing at all in the cone
+        t += DT
+        s = sc.update(_at(open_space, t), None, t, 0.0, True, 0.5)
+        assert s.is_stop and s.reason is SafetyReason.BLIND_ZONE
+    far = make_scan([((5.0, -5.0), (5.0, 5.0))], range_min=0.4)
+    for _ in range(12):  # the beams see past where it was: clear, then hold, then DRIVE
+        t += DT
+        s = sc.update(_at(far, t), None, t, 0.0, True, 0.5)
+    assert s.state is SafetyState.DRIVE and not s.blind_latched

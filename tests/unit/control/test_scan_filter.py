@@ -1,0 +1,132 @@
+"""Sector slicing and clean-up of robot-frame scans."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from control.scan_filter import (
+    FilterParams,
+    ScanFilter,
+    extract_points,
+    front_cone_angles,
+    mad_inliers,
+    side_sector_angles,
+    slice_sector,
+)
+
+from .synth import make_scan, scan_from_ranges, wall
+
+
+def test_side_sectors_match_the_report() -> None:
+    lo, hi = side_sector_angles("left")
+    assert math.degrees(lo) == pytest.approx(-30.0)
+    assert math.degrees(hi) == pytest.approx(90.0)
+    lo, hi = side_sector_angles("right")
+    assert math.degrees(lo) == pytest.approx(-90.0)
+    assert math.degrees(hi) == pytest.approx(30.0)
+    lo, hi = side_sector_angles("left", 90.0)
+    assert math.degrees(lo) == pytest.approx(0.0)
+    with pytest.raises(ValueError):
+        side_sector_angles("up")  # type: ignore[arg-type]
+
+
+def test_front_cone_is_centred() -> None:
+    lo, hi = front_cone_angles(40.0)
+    assert math.degrees(lo) == pytest.approx(-20.0)
+    assert math.degrees(hi) == pytest.approx(20.0)
+
+
+def test_slice_is_independent_of_the_angle_convention() -> None:
+    n = 360
+    inc = 2 * math.pi / n
+    r = np.arange(n, dtype=np.float64) + 1.0
+    a = scan_from_ranges(r, angle_min=-math.pi, angle_increment=inc)
+    # The same bins, but the scan starts at 0 and runs to 2*pi.
+    b = scan_from_ranges(np.roll(r, -180), angle_min=0.0, angle_increment=inc)
+    lo, hi = side_sector_angles("right")
+    ra, _ = slice_sector(a, lo, hi)
+    rb, ab = slice_sector(b, lo, hi)
+    assert ra.size == 121  # both edges included at 1 deg bins
+    assert sorted(ra) == sorted(rb)
+    wrapped = (ab + math.pi) % (2 * math.pi) - math.pi
+    assert np.all(wrapped >= lo - 1e-9)
+    assert np.all(wrapped <= hi + 1e-9)
+
+
+def test_invalid_bins_are_dropped_and_counted() -> None:
+    scan = make_scan([wall(1.0)], range_min=0.4, range_max=10.0)
+    lo, hi = side_sector_angles("left")
+    ranges = scan.ranges.copy()
+    ang = scan.angles
+    idx = np.flatnonzero((ang > math.radians(40)) & (ang < math.radians(80)))[:6]
+    ranges[idx] = [np.inf, np.nan, 0.0, -1.0, 0.2, 50.0]
+    bad = scan_from_ranges(
+        ranges,
+        angle_min=scan.angle_min,
+        angle_increment=scan.angle_increment,
+        range_min=0.4,
+        range_max=10.0,
+    )
+    clean = extract_points(scan, lo, hi, FilterParams(outlier_k=0.0))
+    dirty = extract_points(bad, lo, hi, FilterParams(outlier_k=0.0))
+    assert dirty.n == clean.n - 6
+    assert dirty.n_invalid == clean.n_invalid + 6
+    assert np.all(np.isfinite(dirty.x))
+    np.testing.assert_allclose(dirty.y, 1.0, atol=1e-9)  # every kept point is on the wall
+
+
+def test_outlier_spikes_are_removed() -> None:
+    scan = make_scan([wall(1.0)], noise=0.005, range_max=30.0)
+    lo, hi = side_sector_angles("left")
+    ranges = scan.ranges.copy()
+    ang = scan.angles
+    spikes = np.flatnonzero((ang > math.radians(50)) & (ang < math.radians(85)))[::10]
+    ranges[spikes] = 25.0  # a return from far beyond the wall: a hole or garbage
+    spiky = scan_from_ranges(
+        ranges, angle_min=scan.angle_min, angle_increment=scan.angle_increment, range_max=30.0
+    )
+    pts = extract_points(spiky, lo, hi, FilterParams(outlier_k=3.0))
+    assert pts.n_outliers >= spikes.size
+    assert not np.any(pts.ranges > 20.0)
+    # The wall itself survives: points near the perpendicular are kept.
+    assert np.count_nonzero(np.abs(pts.y - 1.0) < 0.05) > 150
+    off = extract_points(spiky, lo, hi, FilterParams(outlier_k=0.0))
+    assert np.any(off.ranges > 20.0)
+    assert off.n_outliers == 0
+
+
+def test_mad_floor_keeps_equal_ranges() -> None:
+    r = np.full(100, 2.0)
+    r[::7] += 1e-4  # below any sensor's noise
+    assert np.all(mad_inliers(r, 3.0, 0.02))
+    r[3] = 2.5
+    keep = mad_inliers(r, 3.0, 0.02)
+    assert not keep[3]
+    assert np.count_nonzero(keep) == 99
+
+
+def test_no_estimate_is_counted() -> None:
+    f = ScanFilter.for_side("right", FilterParams(min_points=8))
+    empty = scan_from_ranges(
+        np.full(720, np.inf), angle_min=-math.pi, angle_increment=math.pi / 360
+    )
+    assert f(empty) is None
+    few = empty.ranges.copy()
+    few[200:205] = 1.0  # 5 points at -80 deg: fewer than min_points
+    assert f(scan_from_ranges(few, angle_min=-math.pi, angle_increment=math.pi / 360)) is None
+    good = make_scan([wall(-1.0)])
+    pts = f(good)
+    assert pts is not None and pts.n >= 8
+    assert f.scans == 3
+    assert f.no_estimate == 2
+    assert f.sector == side_sector_angles("right")
+
+
+def test_cartesian_conversion() -> None:
+    scan = scan_from_ranges([2.0, 2.0, 2.0], angle_min=-math.pi / 2, angle_increment=math.pi / 2)
+    pts = extract_points(scan, -math.pi, math.pi, FilterParams(outlier_k=0.0))
+    np.testing.assert_allclose(pts.x, [0.0, 2.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(pts.y, [-2.0, 0.0, 2.0], atol=1e-12)
