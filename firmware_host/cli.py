@@ -17,7 +17,11 @@ from firmware_host import __version__
 
 # name -> (module, one-line help). Order is the order in ``racecar --help``.
 COMMANDS: dict[str, tuple[str, str]] = {
+    "sim": ("firmware_host.sim_cli", "drive the simulated car with the real runtime (start here)"),
+    "run": ("firmware_host.run_cli", "drive the car (what the systemd unit starts)"),
     "config": ("firmware_host.config_cli", "print the default config or check a config file"),
+    "simcar": ("firmware_host.simcar_cli", "run the simulated car alone, as its own process"),
+    "lidar": ("firmware_host.lidar_cli", "inspect and export Velodyne captures"),
 }
 
 

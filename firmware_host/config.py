@@ -89,14 +89,22 @@ class LidarConfig:
     range_min: float = setting(0.4, "m; nearer returns are dropped", min=0.0, max=10.0)
     range_max: float = setting(30.0, "m; farther returns are dropped", min=1.0, max=200.0)
     z_min: float = setting(
-        -0.05, "m, robot frame; lower bound of the 'band' scan", min=-5.0, max=5.0
+        0.05,
+        "m above the ground, robot frame; lower bound of the 'band' scan (above the floor)",
+        min=-5.0,
+        max=5.0,
     )
     z_max: float = setting(0.5, "m, robot frame; upper bound of the 'band' scan", min=-5.0, max=5.0)
     mount_x: float = setting(
-        0.10, "m; sensor position ahead of the robot origin", min=-2.0, max=2.0
+        0.275, "m; sensor position ahead of the robot origin (rear axle)", min=-2.0, max=2.0
     )
     mount_y: float = setting(0.0, "m; sensor position left of the robot origin", min=-2.0, max=2.0)
-    mount_z: float = setting(0.15, "m; sensor height above the robot origin", min=-1.0, max=3.0)
+    mount_z: float = setting(
+        0.15,
+        "m; sensor height above the ground (the robot origin is on the ground)",
+        min=-1.0,
+        max=3.0,
+    )
     mount_yaw_deg: float = setting(
         0.0, "deg; sensor yaw in the robot frame (the lab report's car: 60)", min=-180.0, max=180.0
     )
@@ -207,8 +215,12 @@ class FollowerConfig:
         choices=("none", "steering", "curvature"),
     )
     min_speed: float = setting(0.5, "m/s, the speed schedule's floor", min=0.0, max=10.0)
-    wheelbase: float = setting(0.325, "m, for the 'curvature' schedule (kappa = tan(steer)/L)", min=0.05, max=2.0)
-    lateral_accel: float = setting(2.0, "m/s^2 allowed by the 'curvature' schedule", min=0.1, max=20.0)
+    wheelbase: float = setting(
+        0.325, "m, for the 'curvature' schedule (kappa = tan(steer)/L)", min=0.05, max=2.0
+    )
+    lateral_accel: float = setting(
+        2.0, "m/s^2 allowed by the 'curvature' schedule", min=0.1, max=20.0
+    )
 
 
 @dataclass(frozen=True)
@@ -221,7 +233,9 @@ class SafetyConfig:
     )
     front_offset: float = setting(0.25, "m from the LIDAR to the front bumper", min=0.0, max=2.0)
     half_width: float = setting(0.15, "m, half the car's width", min=0.0, max=1.0)
-    corridor_margin: float = setting(0.05, "m added to half_width for the swept corridor", min=0.0, max=1.0)
+    corridor_margin: float = setting(
+        0.05, "m added to half_width for the swept corridor", min=0.0, max=1.0
+    )
     brake_decel: float = setting(4.0, "m/s^2 the car can brake at", min=0.5, max=20.0)
     latency: float = setting(0.1, "s from a scan to braking", min=0.0, max=2.0)
     margin: float = setting(0.25, "m kept free in front of the bumper", min=0.0, max=5.0)

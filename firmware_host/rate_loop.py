@@ -51,4 +51,6 @@ class FixedRateLoop:
                 self.overruns += 1
                 self.missed += missed
                 if self.overruns <= 5 or self.overruns % 100 == 0:
-                    log.warning("loop.overrun", loop=self.name, missed=missed, overruns=self.overruns)
+                    log.warning(
+                        "loop.overrun", loop=self.name, missed=missed, overruns=self.overruns
+                    )

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import anyio
 import pytest
 import trio.testing
@@ -10,7 +12,9 @@ from firmware_host.rate_loop import FixedRateLoop
 
 
 def run_mock(fn):  # type: ignore[no-untyped-def]
-    return anyio.run(fn, backend="trio", backend_options={"clock": trio.testing.MockClock(autojump_threshold=0)})
+    return anyio.run(
+        fn, backend="trio", backend_options={"clock": trio.testing.MockClock(autojump_threshold=0)}
+    )
 
 
 def test_ticks_on_deadlines_without_drift() -> None:
@@ -27,7 +31,7 @@ def test_ticks_on_deadlines_without_drift() -> None:
             await loop.run(step)
 
     run_mock(main)
-    periods = [b - a for a, b in zip(times, times[1:])]
+    periods = [b - a for a, b in itertools.pairwise(times)]
     assert len(times) == 49
     assert all(p == pytest.approx(0.02) for p in periods)
 
@@ -47,7 +51,7 @@ def test_overrun_skips_missed_ticks() -> None:
 
     run_mock(main)
     assert loop.overruns == 1 and loop.missed == 5
-    gaps = [round(b - a, 6) for a, b in zip(times, times[1:])]
+    gaps = [round(b - a, 6) for a, b in itertools.pairwise(times)]
     # After the overrun the loop resumes on the grid, with no burst of catch-up ticks.
     assert min(gaps) >= 0.005
     assert all(round((t - times[0]) / 0.01, 6).is_integer() for t in times)

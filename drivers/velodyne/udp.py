@@ -1,0 +1,183 @@
+"""The Velodyne UDP transport: receive datagrams, filter them, count what was dropped.
+
+I/O only: ``VelodyneReceiver`` yields ``(payload, arrival_time)`` for every datagram
+of the expected size from the expected sender; decoding and assembly happen
+elsewhere. ``arrival_time`` is ``anyio.current_time()`` when the datagram was read.
+
+    async with VelodyneReceiver(port=2368, sensor_ip="192.168.1.201") as rx:
+        async for payload, now in rx:
+            scans = assembler.feed(payload, now)
+
+The socket's SO_RCVBUF is raised to ``rcvbuf_bytes`` (default 1 MiB, about 1.1 s of
+VLP-16 data); the kernel may cap it at ``net.core.rmem_max``, and ``rcvbuf_bytes_got``
+says what it granted (Linux reports twice the usable size). A summary of the counters
+is logged once per ``log_interval`` seconds, also while no datagram arrives.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import socket
+from collections.abc import AsyncIterator
+from types import TracebackType
+
+import anyio
+import structlog
+from anyio.abc import SocketAttribute, UDPSocket
+
+from drivers.velodyne.models import DATA_PACKET_SIZE
+
+__all__ = ["DEFAULT_RCVBUF", "VelodyneReceiver"]
+
+log = structlog.get_logger(__name__)
+
+DEFAULT_RCVBUF = 1 << 20
+_SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)  # Linux, needs CAP_NET_ADMIN
+
+
+class VelodyneReceiver:
+    """An anyio UDP receiver for Velodyne data (or, with ``payload_size=512``, position) packets.
+
+    Counters (attributes): ``received`` (datagrams read), ``accepted``,
+    ``dropped_size`` (wrong length), ``dropped_source`` (not from ``sensor_ip``),
+    ``bytes_received``. ``local_address`` is the bound (host, port) once open.
+    """
+
+    def __init__(
+        self,
+        host: str = "0.0.0.0",
+        port: int = 2368,
+        *,
+        sensor_ip: str | None = None,
+        payload_size: int = DATA_PACKET_SIZE,
+        rcvbuf_bytes: int = DEFAULT_RCVBUF,
+        log_interval: float = 1.0,
+        name: str = "velodyne",
+    ) -> None:
+        self.host = host
+        self.port = port
+        self.sensor_ip = sensor_ip or None
+        self.payload_size = payload_size
+        self.rcvbuf_bytes = rcvbuf_bytes
+        self.log_interval = log_interval
+        self.name = name
+        self.received = 0
+        self.accepted = 0
+        self.dropped_size = 0
+        self.dropped_source = 0
+        self.bytes_received = 0
+        self.rcvbuf_bytes_got = 0
+        self.local_address: tuple[str, int] | None = None
+        self._sock: UDPSocket | None = None
+        self._next_log = math.inf
+        self._last_logged = (0, 0, 0, 0)
+
+    async def __aenter__(self) -> VelodyneReceiver:
+        await self.open()
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        await self.aclose()
+
+    async def open(self) -> None:
+        """Bind the socket and raise its receive buffer."""
+        sock = await anyio.create_udp_socket(local_host=self.host, local_port=self.port)
+        raw: socket.socket = sock.extra(SocketAttribute.raw_socket)
+        self.rcvbuf_bytes_got = _raise_rcvbuf(raw, self.rcvbuf_bytes)
+        addr = sock.extra(SocketAttribute.local_address)
+        self.local_address = (str(addr[0]), int(addr[1]))
+        self._sock = sock
+        self._next_log = anyio.current_time() + self.log_interval
+        log.info(
+            f"{self.name}_udp_open",
+            address=f"{self.local_address[0]}:{self.local_address[1]}",
+            sensor_ip=self.sensor_ip,
+            rcvbuf_requested=self.rcvbuf_bytes,
+            rcvbuf_got=self.rcvbuf_bytes_got,
+        )
+        if self.rcvbuf_bytes_got < self.rcvbuf_bytes:
+            log.warning(
+                f"{self.name}_rcvbuf_capped",
+                requested=self.rcvbuf_bytes,
+                got=self.rcvbuf_bytes_got,
+                hint="raise net.core.rmem_max (sysctl) to allow more",
+            )
+
+    async def aclose(self) -> None:
+        """Close the socket (idempotent)."""
+        if self._sock is not None:
+            sock, self._sock = self._sock, None
+            await sock.aclose()
+            self.log_summary()
+
+    async def receive(self) -> tuple[bytes, float]:
+        """The next accepted datagram and its arrival time (process clock)."""
+        sock = self._sock
+        if sock is None:
+            raise RuntimeError("VelodyneReceiver is not open")
+        while True:
+            now = anyio.current_time()
+            if now >= self._next_log:
+                self._tick(now)
+            got: tuple[bytes, tuple[str, int]] | None = None
+            with anyio.move_on_after(max(self._next_log - now, 0.0)):
+                got = await sock.receive()
+            if got is None:
+                continue  # no datagram before the next summary is due
+            payload, (src, _sport) = got
+            arrival = anyio.current_time()
+            self.received += 1
+            self.bytes_received += len(payload)
+            if self.sensor_ip is not None and src != self.sensor_ip:
+                self.dropped_source += 1
+                continue
+            if len(payload) != self.payload_size:
+                self.dropped_size += 1
+                continue
+            self.accepted += 1
+            return payload, arrival
+
+    def __aiter__(self) -> AsyncIterator[tuple[bytes, float]]:
+        return self._iterate()
+
+    async def _iterate(self) -> AsyncIterator[tuple[bytes, float]]:
+        while True:
+            yield await self.receive()
+
+    def _tick(self, now: float) -> None:
+        self._next_log = now + self.log_interval
+        self.log_summary()
+
+    def log_summary(self) -> None:
+        """Log the counters (a warning when drops grew since the last summary)."""
+        counts = (self.received, self.accepted, self.dropped_size, self.dropped_source)
+        dropped_more = (counts[2], counts[3]) != (self._last_logged[2], self._last_logged[3])
+        idle = counts[0] == self._last_logged[0]
+        self._last_logged = counts
+        (log.warning if dropped_more or idle else log.info)(
+            f"{self.name}_udp",
+            received=self.received,
+            accepted=self.accepted,
+            dropped_size=self.dropped_size,
+            dropped_source=self.dropped_source,
+            idle=idle,
+        )
+
+
+def _raise_rcvbuf(raw: socket.socket, wanted: int) -> int:
+    """Ask for ``wanted`` bytes of receive buffer; return what the kernel reports."""
+    # SO_RCVBUFFORCE passes rmem_max but needs CAP_NET_ADMIN; SO_RCVBUF is capped.
+    with contextlib.suppress(OSError):
+        raw.setsockopt(socket.SOL_SOCKET, _SO_RCVBUFFORCE, wanted)
+    got = int(raw.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+    if got < wanted:
+        with contextlib.suppress(OSError):
+            raw.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, wanted)
+        got = int(raw.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+    return got

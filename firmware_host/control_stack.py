@@ -1,0 +1,134 @@
+"""The control path without I/O: scans in, the arbiter's output out.
+
+The runtime's tasks, the lockstep scenario runner and replay all drive this one
+object, so the same code decides the commands in every mode. Nothing here
+reads a clock or touches a device: every method takes ``now``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from control.follower import FollowerParams, WallFollower
+from control.messages import ZERO_DRIVE, Drive, LaserScan
+from control.safety import SafetyController, SafetyParams, SafetyStatus
+from drivers.vesc.ackermann import AckermannConversion, VescCommand
+from firmware_host.arbiter import NAVIGATION, SAFETY, Arbiter, ArbiterOutput, Limits, Transition
+from firmware_host.config import Config
+
+FOLLOWER_SECTOR = "follower"
+SAFETY_SECTOR = "safety"
+
+
+def _pick(cls: type[Any], section: object, **extra: Any) -> Any:
+    """Build ``cls`` from the same-named keys of a config section."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    values = {k: v for k, v in dataclasses.asdict(section).items() if k in names}  # type: ignore[call-overload]
+    values.update(extra)
+    return cls(**values)
+
+
+def follower_params(cfg: Config) -> FollowerParams:
+    """``[follower]`` (and ``limits.max_steering``) as the follower's parameters."""
+    p: FollowerParams = _pick(FollowerParams, cfg.follower, max_steering=cfg.limits.max_steering)
+    return p
+
+
+def safety_params(cfg: Config) -> SafetyParams:
+    """``[safety]`` as the safety controller's parameters."""
+    p: SafetyParams = _pick(SafetyParams, cfg.safety)
+    return p
+
+
+def limits(cfg: Config) -> Limits:
+    """``[limits]`` as the arbiter's output limits."""
+    lim: Limits = _pick(Limits, cfg.limits)
+    return lim
+
+
+def conversion(cfg: Config) -> AckermannConversion:
+    """``[vesc]``'s Ackermann gains and clamps."""
+    conv: AckermannConversion = _pick(AckermannConversion, cfg.vesc)
+    return conv
+
+
+def make_arbiter(cfg: Config, on_transition: Any = None) -> Arbiter:
+    """The three-input arbiter configured from ``[arbiter]`` and ``[limits]``."""
+    a = cfg.arbiter
+    return Arbiter.with_defaults(
+        limits(cfg),
+        priorities=(a.teleop_priority, a.safety_priority, a.navigation_priority),
+        timeouts=(a.teleop_timeout, a.safety_timeout, a.navigation_timeout),
+        on_transition=on_transition,
+    )
+
+
+class ControlStack:
+    """Follower, safety controller, arbiter and Ackermann conversion, wired as the runtime runs them."""
+
+    def __init__(self, cfg: Config, on_transition: Any = None) -> None:
+        self.cfg = cfg
+        self.arbiter = make_arbiter(cfg, on_transition)
+        self.follower = WallFollower(follower_params(cfg))
+        self.safety = SafetyController(safety_params(cfg))
+        self.conversion = conversion(cfg)
+        self.last_output: ArbiterOutput | None = None
+
+    @property
+    def sectors(self) -> dict[str, tuple[float, float]]:
+        """The robot-frame sectors (rad) the follower and safety need from the assembler."""
+        return {FOLLOWER_SECTOR: self.follower.sector, SAFETY_SECTOR: self.safety.cone}
+
+    def on_side_scan(self, scan: LaserScan, now: float) -> Drive | None:
+        """Follower step: submit to navigation; None (counted) when there is no wall estimate."""
+        drive = self.follower.update(scan)
+        if drive is not None:
+            self.arbiter.submit(NAVIGATION, drive, now)
+        return drive
+
+    def commanded_speed(self, now: float) -> float:
+        """The speed safety must plan for: what navigation asks for, or what was last sent."""
+        nav = self.arbiter.live_command(NAVIGATION, now)
+        sent = self.arbiter.last_output.speed
+        return max(sent, nav.speed if nav is not None else 0.0)
+
+    def on_cone_scan(
+        self,
+        scan: LaserScan,
+        now: float,
+        measured_speed: float = float("nan"),
+        speed_fresh: bool = False,
+    ) -> SafetyStatus:
+        """Safety step on the front cone, using the follower's latest wall line."""
+        status = self.safety.update(
+            scan, self.follower.line, now, measured_speed, speed_fresh, self.commanded_speed(now)
+        )
+        self._apply_safety(now)
+        return status
+
+    def on_tick(self, now: float) -> SafetyStatus:
+        """The fixed-rate step: safety's stale-scan watchdog."""
+        status = self.safety.check_stale(now)
+        self._apply_safety(now)
+        return status
+
+    def _apply_safety(self, now: float) -> None:
+        # While in STOP, safety outranks navigation with a zero whenever navigation drives.
+        if self.safety.state.value == "stop":
+            nav = self.arbiter.live_command(NAVIGATION, now)
+            if nav is not None and nav.speed != 0.0:
+                self.arbiter.submit(SAFETY, ZERO_DRIVE, now)
+
+    def output(self, now: float) -> tuple[ArbiterOutput, VescCommand]:
+        """The arbiter's limited output at ``now`` and its VESC command."""
+        out = self.arbiter.output(now)
+        self.last_output = out
+        return out, self.conversion.command(out.drive)
+
+    def zero_command(self) -> VescCommand:
+        """The stop command sent on every exit path."""
+        return self.conversion.stop()
+
+
+__all__ = ["FOLLOWER_SECTOR", "SAFETY_SECTOR", "ControlStack", "Transition"]

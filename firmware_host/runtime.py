@@ -1,0 +1,521 @@
+"""The runtime: one anyio task graph that drives the car.
+
+Tasks, in one task group (the VESC transport's I/O loop runs in an outer group
+so it outlives the control tasks and can carry the final zero):
+
+- ``lidar``: UDP datagrams -> rotation and sector assembly -> the newest
+  follower-sector scan and safety-cone scan, each on a one-slot memory stream
+  where the newest scan wins and a replaced one is counted as dropped;
+- ``follower``: side sector -> wall fit and PD -> ``navigation`` input;
+- ``safety``: front cone and the follower's wall line -> DRIVE/STOP ->
+  ``safety`` input;
+- ``teleop``: the joystick's dead-man gates, e-stop and 50 Hz teleop repeat;
+- ``output``: a deadline-scheduled loop (``arbiter.rate_hz``) that runs the
+  LIDAR watchdog, closes timed-out rotations, re-sends the current output,
+  expires stale inputs and sends an explicit zero when nothing is live;
+- ``health``: the once-a-second summary line and systemd ``STATUS=``;
+- ``watchdog``: ``WATCHDOG=1`` every ``WATCHDOG_USEC/2``, only while the
+  output loop has ticked recently;
+- ``signals``: SIGTERM / SIGINT -> ``STOPPING=1`` and a clean stop.
+
+The command path is event-driven: a controller's new command is written to
+the VESC by the controller's own task, at once; the output loop only keeps it
+alive. Every exit path (a task raising, a signal, a device failing at start)
+ends with a zero command sent under a shielded cancel scope, then the logs and
+the recording are flushed.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import signal
+import sys
+import traceback
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import anyio
+import structlog
+from anyio.abc import TaskStatus
+from anyio.streams.memory import MemoryObjectReceiveStream, MemoryObjectSendStream
+
+from control.messages import LaserScan
+from drivers.joystick import JoystickDevice
+from drivers.velodyne.assembly import LaserScanProjector, MountPose, RotationAssembler
+from drivers.velodyne.udp import VelodyneReceiver
+from drivers.vesc.ackermann import VescCommand
+from drivers.vesc.can_transport import VescCanTransport
+from drivers.vesc.serial_transport import VescSerialTransport
+from drivers.vesc.transport import VescTransport
+from firmware_host.arbiter import Transition
+from firmware_host.config import Config
+from firmware_host.control_stack import FOLLOWER_SECTOR, SAFETY_SECTOR, ControlStack
+from firmware_host.logs import flush_logs
+from firmware_host.rate_loop import FixedRateLoop
+from firmware_host.sdnotify import SdNotifier, watchdog_interval
+from firmware_host.stats import Histogram, RateMeter
+from firmware_host.teleop import TeleopStats, run_teleop
+
+log = structlog.get_logger(__name__)
+
+# Exit codes: 0 clean stop (signal), 1 a fault (task crash, device failure).
+EXIT_OK = 0
+EXIT_FAULT = 1
+
+
+class DeviceError(RuntimeError):
+    """A device could not be opened; the message says which, where and what to check."""
+
+
+def make_vesc(cfg: Config) -> VescTransport:
+    """The VESC transport named by ``[vesc] transport``."""
+    v = cfg.vesc
+    if v.transport == "can":
+        return VescCanTransport(
+            v.can_interface,
+            v.can_channel,
+            v.can_bitrate,
+            v.controller_id,
+            reconnect_max=v.reconnect_max,
+        )
+    return VescSerialTransport(v.port, v.baudrate, v.poll_hz, v.reply_timeout, v.reconnect_max)
+
+
+def make_assembler(cfg: Config, sectors: dict[str, tuple[float, float]]) -> RotationAssembler:
+    """The rotation/sector assembler for ``[lidar]``, with the controllers' sectors registered."""
+    c = cfg.lidar
+    projector = LaserScanProjector(
+        mount=MountPose(
+            x=c.mount_x,
+            y=c.mount_y,
+            z=c.mount_z,
+            yaw=math.radians(c.mount_yaw_deg),
+            roll=math.radians(c.mount_roll_deg),
+            pitch=math.radians(c.mount_pitch_deg),
+        ),
+        mode="band" if c.scan_mode == "band" else "ring",
+        z_min=c.z_min,
+        z_max=c.z_max,
+        bin_width=math.radians(c.bin_width_deg),
+        range_min=c.range_min,
+        range_max=c.range_max,
+    )
+    asm = RotationAssembler(
+        projector,
+        model=None if c.model == "auto" else c.model,
+        cut_angle=math.radians(c.cut_angle_deg),
+        timeout=c.rotation_timeout,
+    )
+    if c.trigger == "sector":
+        for name, (lo, hi) in sectors.items():
+            asm.add_sector(name, lo, hi)
+    return asm
+
+
+class LatestSlot:
+    """A one-slot memory stream where the newest item wins; replaced items are counted."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        send, recv = anyio.create_memory_object_stream[LaserScan](1)
+        self._send: MemoryObjectSendStream[LaserScan] = send
+        self.receive: MemoryObjectReceiveStream[LaserScan] = recv
+        # The producer keeps its own receive handle so it can discard the stale item.
+        self._drain: MemoryObjectReceiveStream[LaserScan] = recv.clone()
+        self.dropped = 0
+        self.published = 0
+
+    def publish(self, item: LaserScan) -> None:
+        """Offer ``item``; never blocks."""
+        try:
+            self._send.send_nowait(item)
+        except anyio.WouldBlock:
+            try:
+                self._drain.receive_nowait()
+                self.dropped += 1
+            except anyio.WouldBlock:
+                pass
+            self._send.send_nowait(item)
+        self.published += 1
+
+
+@dataclass
+class RuntimeStats:
+    """What the health summary reports."""
+
+    latency: Histogram = field(default_factory=Histogram)  # scan's last packet -> frame written
+    data_age: Histogram = field(default_factory=Histogram)  # oldest point used -> frame written
+    frames: RateMeter = field(default_factory=RateMeter)
+    packets: RateMeter = field(default_factory=RateMeter)
+    follower_scans: RateMeter = field(default_factory=RateMeter)
+    safety_scans: RateMeter = field(default_factory=RateMeter)
+    commands_dropped: int = 0
+    lidar_stale: int = 0
+
+
+class Runtime:
+    """The car's process. ``await Runtime(cfg).run()`` returns the exit code.
+
+    The devices default to the ones ``cfg`` names; tests and the simulator may
+    inject their own (any ``VescTransport``, a ``JoystickDevice``, a bound
+    ``VelodyneReceiver``).
+    """
+
+    def __init__(
+        self,
+        cfg: Config,
+        *,
+        vesc: VescTransport | None = None,
+        joystick: JoystickDevice | None = None,
+        receiver: VelodyneReceiver | None = None,
+        notifier: SdNotifier | None = None,
+        recorder: Any = None,
+        startup_timeout: float = 5.0,
+    ) -> None:
+        self.cfg = cfg
+        self.stack = ControlStack(cfg, on_transition=self._on_transition)
+        self.vesc = vesc if vesc is not None else make_vesc(cfg)
+        self.joystick = (
+            joystick
+            if joystick is not None
+            else JoystickDevice(cfg.joystick.device, reopen_interval=cfg.joystick.reopen_interval)
+        )
+        self.receiver = (
+            receiver
+            if receiver is not None
+            else VelodyneReceiver(
+                cfg.lidar.host,
+                cfg.lidar.port,
+                sensor_ip=cfg.lidar.sensor_ip or None,
+                rcvbuf_bytes=cfg.lidar.rcvbuf_bytes,
+                log_interval=cfg.logging.summary_interval,
+            )
+        )
+        self.notifier = notifier if notifier is not None else SdNotifier()
+        self.recorder = recorder
+        self.startup_timeout = startup_timeout
+        self.assembler = make_assembler(cfg, self.stack.sectors)
+        self.stats = RuntimeStats()
+        self.teleop_stats = TeleopStats()
+        self.output_loop = FixedRateLoop("output", cfg.arbiter.rate_hz)
+        self._follower_slot = LatestSlot(FOLLOWER_SECTOR)
+        self._safety_slot = LatestSlot(SAFETY_SECTOR)
+        self._send_lock = anyio.Lock()
+        self._last_scan_time: float | None = None
+        self._stop_reason: str | None = None
+        self.exit_code: int | None = None
+        self.ready = anyio.Event()
+        # Test hook: called in the output loop; a test may block here to stall the loop.
+        self.tick_hook: Callable[[float], Awaitable[None]] | None = None
+        self._cancel: anyio.CancelScope | None = None
+
+    # ------------------------------------------------------------------ the send path
+
+    async def send_output(self, now: float, scan: LaserScan | None = None) -> None:
+        """Compute the arbiter's output at ``now`` and write it to the VESC.
+
+        ``scan`` is the scan that caused it, for the latency histograms. The
+        lock keeps outputs in order: a later decision never goes out before an
+        earlier one.
+        """
+        async with self._send_lock:
+            out, command = self.stack.output(now)
+            written = await self.vesc.send(command)
+        if written is None:
+            self.stats.commands_dropped += 1
+            return
+        self.stats.frames.tick()
+        if scan is not None:
+            self.stats.latency.add(written - scan.received)
+            self.stats.data_age.add(written - scan.oldest)
+        if self.recorder is not None:
+            self.recorder.output(now, out.drive.speed, out.drive.steering, out.active)
+
+    async def send_zero(self, reason: str) -> None:
+        """Send the stop command, shielded from cancellation and bounded in time."""
+        command: VescCommand = self.stack.zero_command()
+        with anyio.CancelScope(shield=True), anyio.move_on_after(0.5) as scope:
+            async with self._send_lock:
+                written = await self.vesc.send(command)
+        log.warning(
+            "runtime.zero_sent"
+            if not scope.cancelled_caught and written is not None
+            else "runtime.zero_not_sent",
+            reason=reason,
+            connected=self.vesc.connected,
+        )
+
+    def _on_transition(self, t: Transition) -> None:
+        if self.recorder is not None:
+            self.recorder.health(
+                t.time, {"transition": t.reason, "previous": t.previous, "active": t.active}
+            )
+
+    # ------------------------------------------------------------------ tasks
+
+    def _route(self, scans: list[LaserScan]) -> None:
+        for scan in scans:
+            self._last_scan_time = scan.stamp
+            if scan.sector == FOLLOWER_SECTOR:
+                self._follower_slot.publish(scan)
+            elif scan.sector == SAFETY_SECTOR:
+                self._safety_slot.publish(scan)
+            elif scan.sector is None and self.cfg.lidar.trigger == "rotation":
+                self._follower_slot.publish(scan)
+                self._safety_slot.publish(scan)
+            if self.recorder is not None and scan.sector is None:
+                self.recorder.scan(scan.stamp, scan)
+
+    async def _lidar_task(self) -> None:
+        async for payload, arrival in self.receiver:
+            self.stats.packets.tick()
+            if self.recorder is not None:
+                self.recorder.packet(arrival, payload)
+            self._route(self.assembler.feed(payload, arrival))
+
+    async def _follower_task(self) -> None:
+        async for scan in self._follower_slot.receive:
+            now = anyio.current_time()
+            self.stats.follower_scans.tick()
+            drive = self.stack.on_side_scan(scan, now)
+            line = self.stack.follower.line
+            if self.recorder is not None and line is not None and drive is not None:
+                self.recorder.wall(now, line.m, line.b, None, None)
+                self.recorder.command(now, "navigation", drive.speed, drive.steering)
+            if drive is not None:
+                await self.send_output(now, scan)
+
+    async def _safety_task(self) -> None:
+        async for scan in self._safety_slot.receive:
+            now = anyio.current_time()
+            self.stats.safety_scans.tick()
+            tel = self.vesc.telemetry
+            fresh = self.vesc.telemetry_fresh(now, self.cfg.vesc.telemetry_stale)
+            measured = (
+                self.stack.conversion.erpm_to_speed(tel.erpm) if tel is not None else math.nan
+            )
+            before = self.stack.safety.state
+            status = self.stack.on_cone_scan(scan, now, measured, fresh)
+            if status.state is not before:
+                log.info(
+                    "safety.state",
+                    state=status.state.value,
+                    reason=status.reason.value,
+                    closest=status.closest_range,
+                    speed=round(status.speed, 3),
+                )
+            if self.recorder is not None:
+                self.recorder.safety(now, status)
+            await self.send_output(now, scan)
+
+    async def _output_tick(self, now: float) -> None:
+        if self.tick_hook is not None:
+            await self.tick_hook(now)
+        self._route(self.assembler.poll(now))
+        before = self.stack.safety.state
+        status = self.stack.on_tick(now)
+        if status.state is not before:
+            self.stats.lidar_stale += 1
+            log.warning("safety.state", state=status.state.value, reason=status.reason.value)
+        await self.send_output(now)
+
+    async def _teleop_task(
+        self, *, task_status: TaskStatus[None] = anyio.TASK_STATUS_IGNORED
+    ) -> None:
+        pushes = anyio.Event()
+        pending = [False]
+
+        def on_change(now: float) -> None:
+            # A gate or e-stop change goes out at once, not at the next output tick.
+            pending[0] = True
+            pushes.set()
+
+        async def pusher() -> None:
+            nonlocal pushes
+            while True:
+                await pushes.wait()
+                pushes = anyio.Event()
+                if pending[0]:
+                    pending[0] = False
+                    await self.send_output(anyio.current_time())
+
+        async with anyio.create_task_group() as tg:
+            tg.start_soon(pusher)
+            await tg.start(self.joystick.run)
+            await tg.start(
+                functools.partial(
+                    run_teleop,
+                    self.joystick,
+                    self.stack.arbiter,
+                    self.cfg.joystick,
+                    on_change=on_change,
+                    stats=self.teleop_stats,
+                )
+            )
+            task_status.started()
+
+    async def _health_task(self) -> None:
+        interval = self.cfg.logging.summary_interval
+        while True:
+            await anyio.sleep(interval)
+            summary = self.summary(anyio.current_time())
+            log.info("health", **summary)
+            self.notifier.status(self.status_line(summary))
+            if self.recorder is not None:
+                self.recorder.health(anyio.current_time(), summary)
+
+    def healthy(self, now: float) -> bool:
+        """The control path is alive: the output loop ticked within a few periods."""
+        last = self.output_loop.last_tick
+        return last is not None and now - last <= max(5 * self.output_loop.period, 0.1)
+
+    async def _watchdog_task(self, interval: float) -> None:
+        while True:
+            await anyio.sleep(interval)
+            if self.healthy(anyio.current_time()):
+                self.notifier.watchdog()
+            else:
+                log.error("watchdog.withheld", reason="output loop stalled")
+
+    async def _signal_task(self, scope: anyio.CancelScope) -> None:
+        with anyio.open_signal_receiver(signal.SIGTERM, signal.SIGINT) as signals:
+            async for signum in signals:
+                self._stop_reason = signal.Signals(signum).name
+                self.notifier.stopping()
+                log.info("runtime.stopping", signal=self._stop_reason)
+                scope.cancel()
+                return
+
+    # ------------------------------------------------------------------ summary
+
+    def summary(self, now: float) -> dict[str, Any]:
+        """The per-second health figures."""
+        s = self.stats
+        lat = s.latency.summary_ms()
+        asm = self.assembler
+        rx = self.receiver
+        return {
+            "packets_hz": round(s.packets.take(now), 1),
+            "follower_hz": round(s.follower_scans.take(now), 1),
+            "safety_hz": round(s.safety_scans.take(now), 1),
+            "frames_hz": round(s.frames.take(now), 1),
+            "latency_p50_ms": lat["p50"],
+            "latency_p99_ms": lat["p99"],
+            "data_age_p50_ms": s.data_age.summary_ms()["p50"],
+            "drops": {
+                "scan_slots": self._follower_slot.dropped + self._safety_slot.dropped,
+                "udp_size": rx.dropped_size,
+                "udp_source": rx.dropped_source,
+                "lost_packets": asm.lost_packets,
+                "invalid_packets": asm.invalid_packets,
+                "commands": s.commands_dropped,
+            },
+            "overruns": self.output_loop.overruns,
+            "active": self.stack.arbiter.active,
+            "safety": self.stack.safety.state.value,
+            "safety_reason": self.stack.safety.status.reason.value,
+            "joystick": self.joystick.state.connected,
+            "vesc": self.vesc.connected,
+            "no_estimate": self.stack.follower.no_estimate,
+        }
+
+    @staticmethod
+    def status_line(summary: dict[str, Any]) -> str:
+        """A short line for ``systemctl status``."""
+        return (
+            f"active={summary['active']} safety={summary['safety']} "
+            f"lidar={summary['packets_hz']}pkt/s p99={summary['latency_p99_ms']}ms "
+            f"vesc={'up' if summary['vesc'] else 'down'} joy={'up' if summary['joystick'] else 'down'}"
+        )
+
+    # ------------------------------------------------------------------ lifetime
+
+    async def _open_devices(self) -> None:
+        c = self.cfg
+        try:
+            await self.receiver.open()
+        except OSError as exc:
+            raise DeviceError(
+                f"LIDAR: cannot bind UDP {c.lidar.host}:{c.lidar.port}: {exc.strerror or exc}. "
+                "Check that no other racecar (or ROS velodyne driver) is running and that "
+                "lidar.host is an address of this computer."
+            ) from exc
+        with anyio.move_on_after(self.startup_timeout):
+            await self.vesc.wait_connected()
+        if not self.vesc.connected:
+            where = (
+                f"serial port {c.vesc.port}"
+                if c.vesc.transport == "serial"
+                else f"CAN {c.vesc.can_interface}:{c.vesc.can_channel} id {c.vesc.controller_id}"
+            )
+            raise DeviceError(
+                f"VESC: no answer on {where} within {self.startup_timeout:g} s. Check the USB "
+                "cable and the battery, the udev rule (systemd/99-racecar.rules gives /dev/vesc), "
+                "and that this user is in group dialout."
+            )
+
+    async def run(self) -> int:
+        """Run until a signal (exit 0) or a fault (exit 1). Never raises."""
+        code = EXIT_FAULT
+        try:
+            async with anyio.create_task_group() as outer:
+                outer.start_soon(self.vesc.run)
+                try:
+                    code = await self._run_control()
+                finally:
+                    await self.send_zero(self._stop_reason or "exit")
+                    outer.cancel_scope.cancel()
+        except Exception as exc:  # the supervisor must catch everything
+            code = EXIT_FAULT
+            log.error(
+                "runtime.crashed",
+                error=repr(exc),
+                traceback="".join(traceback.format_exception(exc)),
+            )
+        finally:
+            if self.recorder is not None:
+                self.recorder.close()
+            await self.receiver.aclose()
+            flush_logs()
+        self.exit_code = code
+        return code
+
+    async def _run_control(self) -> int:
+        try:
+            await self._open_devices()
+        except DeviceError as exc:
+            log.error("runtime.device_error", error=str(exc))
+            print(f"racecar: {exc}", file=sys.stderr)
+            return EXIT_FAULT
+        async with anyio.create_task_group() as tg:
+            self._cancel = tg.cancel_scope
+            await tg.start(self._teleop_task)
+            tg.start_soon(self._lidar_task)
+            tg.start_soon(self._follower_task)
+            tg.start_soon(self._safety_task)
+            tg.start_soon(self.output_loop.run, self._output_tick)
+            tg.start_soon(self._health_task)
+            interval = watchdog_interval()
+            if interval is not None:
+                tg.start_soon(self._watchdog_task, interval)
+            tg.start_soon(self._signal_task, tg.cancel_scope)
+            self.notifier.ready()
+            self.ready.set()
+            log.info(
+                "runtime.ready",
+                vesc=self.cfg.vesc.transport,
+                lidar=f"{self.cfg.lidar.host}:{self.cfg.lidar.port}",
+                joystick=self.cfg.joystick.device,
+                watchdog_s=interval,
+            )
+        # Only a signal cancels the group without an exception.
+        return EXIT_OK if self._stop_reason is not None else EXIT_FAULT
+
+    def request_stop(self, reason: str = "requested") -> None:
+        """Ask the runtime to stop cleanly, as a signal would."""
+        self._stop_reason = reason
+        self.notifier.stopping()
+        if self._cancel is not None:
+            self._cancel.cancel()

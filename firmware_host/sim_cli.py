@@ -1,0 +1,286 @@
+"""Drive the simulated car with the real runtime: the README's main job.
+
+  racecar sim                      30 s of wall following on hallway_loop
+  racecar sim --side left --speed 0.5 --distance 0.8 --duration 60
+
+It starts the simulated car (``racecar simcar``) as its own process, with its
+VESC on a pty, its Velodyne on loopback UDP and a scripted joystick on a FIFO
+that holds RB (the autonomy dead-man) from 0.5 s. The runtime runs here, with
+the same drivers it uses on the car. A status line shows the measured speed,
+the car's distance error, the active arbiter input and the safety state; the
+summary at the end uses the simulator's ground truth. Ctrl-C stops both
+processes cleanly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any, TextIO
+
+from firmware_host.config import Config, default_sim_config, load_config, replace
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register ``racecar sim``'s options."""
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.add_argument(
+        "--duration", type=float, default=30.0, help="seconds of driving (default 30)"
+    )
+    parser.add_argument(
+        "--world",
+        default="hallway_loop",
+        help="built-in world, world .toml or map .yaml (default hallway_loop)",
+    )
+    parser.add_argument(
+        "--side", choices=("left", "right"), help="wall to follow (default: the config's, right)"
+    )
+    parser.add_argument(
+        "--speed", type=float, help="cruise speed in m/s (default: the config's, 1.0)"
+    )
+    parser.add_argument(
+        "--distance", type=float, help="desired wall distance in m (default: the config's, 1.0)"
+    )
+    parser.add_argument(
+        "--config", metavar="FILE", help="runtime config (default: the shipped sim config)"
+    )
+    parser.add_argument(
+        "--out", metavar="DIR", help="where logs and truth go (default runs/sim-<time>)"
+    )
+    parser.add_argument(
+        "--script", default="0.5 hold RB", help="joystick script (default: hold RB from 0.5 s)"
+    )
+    parser.add_argument("--seed", type=int, default=1, help="seed of the simulated sensor's flaws")
+
+
+def free_udp_port() -> int:
+    """A UDP port that is free on loopback now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def sim_config(
+    base: Config,
+    out: Path,
+    port: int,
+    side: str | None,
+    speed: float | None,
+    distance: float | None,
+) -> Config:
+    """The runtime's config for a sim run: loopback LIDAR, the pty and FIFO in ``out``."""
+    follower: dict[str, Any] = {}
+    if side is not None:
+        follower["side"] = side
+    if speed is not None:
+        follower["speed"] = speed
+    if distance is not None:
+        follower["distance"] = distance
+    want = follower.get("speed", base.follower.speed)
+    return replace(
+        base,
+        lidar={"host": "127.0.0.1", "port": port, "sensor_ip": "127.0.0.1"},
+        vesc={"transport": "serial", "port": str(out / "vesc")},
+        joystick={"device": str(out / "joystick")},
+        follower=follower,
+        limits={"max_speed": max(base.limits.max_speed, want)},
+    )
+
+
+def simcar_command(
+    args: argparse.Namespace, out: Path, port: int, config_path: Path, duration: float
+) -> list[str]:
+    """The ``racecar simcar`` command line for this run."""
+    return [
+        sys.executable,
+        "-m",
+        "firmware_host",
+        "simcar",
+        "--world",
+        args.world,
+        "--lidar-to",
+        f"127.0.0.1:{port}",
+        "--vesc-pty",
+        str(out / "vesc"),
+        "--joystick-fifo",
+        str(out / "joystick"),
+        "--script",
+        args.script,
+        "--duration",
+        f"{duration:g}",
+        "--out",
+        str(out),
+        "--config",
+        str(config_path),
+        "--seed",
+        str(args.seed),
+    ]
+
+
+class StatusLine:
+    """The live status line: rewritten in place on a TTY, one line a second otherwise."""
+
+    def __init__(self, stream: TextIO) -> None:
+        self.stream = stream
+        self.tty = stream.isatty()
+        self._last_plain = -math.inf
+
+    def show(self, t: float, text: str) -> None:
+        if self.tty:
+            self.stream.write("\r\x1b[2K" + text)
+            self.stream.flush()
+        elif t - self._last_plain >= 1.0:
+            self._last_plain = t
+            self.stream.write(text + "\n")
+            self.stream.flush()
+
+    def end(self) -> None:
+        if self.tty:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the simulated car and the runtime together; print the summary."""
+    from firmware_host.config import ConfigError
+
+    try:
+        base = load_config(args.config) if args.config else default_sim_config()
+        stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        out = Path(args.out or f"runs/sim-{stamp}").resolve()
+        out.mkdir(parents=True, exist_ok=True)
+        port = free_udp_port()
+        cfg = sim_config(base, out, port, args.side, args.speed, args.distance)
+    except ConfigError as exc:
+        print(f"racecar sim: {exc}", file=sys.stderr)
+        return 2
+    from firmware_host.config import to_toml
+
+    config_path = out / "config.toml"
+    config_path.write_text(to_toml(cfg))
+    import anyio
+
+    from firmware_host.logs import configure_logging
+
+    print(
+        f"racecar sim: world {args.world}, follow the {cfg.follower.side} wall at "
+        f"{cfg.follower.distance:g} m, {cfg.follower.speed:g} m/s, for {args.duration:g} s"
+    )
+    print(f"  logs: {out}")
+    with (out / "runtime.jsonl").open("w") as log_file, (out / "simcar.jsonl").open("w") as car_out:
+        configure_logging(args.log_level or cfg.logging.level, "json", stream=log_file)
+        # The car runs longer than the drive so that the runtime's last zero reaches it.
+        car = subprocess.Popen(
+            simcar_command(args, out, port, config_path, args.duration + 30.0),
+            stdout=car_out,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
+        runtime: Any = None
+        try:
+            code, runtime = anyio.run(_run_sim, args, cfg, car)
+        finally:
+            if car.poll() is None:
+                car.send_signal(signal.SIGTERM)
+            try:
+                car.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                os.killpg(car.pid, signal.SIGKILL)
+                car.wait()
+    if runtime is not None:
+        print_summary(args, cfg, out, runtime)
+    return int(code)
+
+
+async def _run_sim(
+    args: argparse.Namespace, cfg: Config, car: subprocess.Popen[bytes]
+) -> tuple[int, Any]:
+    import anyio
+
+    from firmware_host.runtime import Runtime
+
+    status = StatusLine(sys.stdout)
+    runtime = Runtime(cfg, startup_timeout=20.0)
+    code = 1
+    try:
+        async with anyio.create_task_group() as tg:
+
+            async def drive() -> None:
+                nonlocal code
+                code = await runtime.run()
+                tg.cancel_scope.cancel()
+
+            async def show() -> None:
+                await runtime.ready.wait()
+                t0 = anyio.current_time()
+                while True:
+                    t = anyio.current_time() - t0
+                    if t >= args.duration:
+                        runtime.request_stop("duration reached")
+                        return
+                    if car.poll() is not None:
+                        runtime.request_stop("simulated car exited")
+                        return
+                    tel = runtime.vesc.telemetry
+                    speed = runtime.stack.conversion.erpm_to_speed(tel.erpm) if tel else math.nan
+                    err = runtime.stack.follower.error
+                    status.show(
+                        t,
+                        f"t={t:5.1f}s  speed={speed:5.2f} m/s  error="
+                        + (f"{err:+.3f} m" if err is not None else "  n/a  ")
+                        + f"  active={runtime.stack.arbiter.active or 'none':10s}"
+                        f"  safety={runtime.stack.safety.state.value}",
+                    )
+                    await anyio.sleep(0.1)
+
+            tg.start_soon(drive)
+            tg.start_soon(show)
+    finally:
+        status.end()
+    return code, runtime
+
+
+def print_summary(args: argparse.Namespace, cfg: Config, out: Path, runtime: Any) -> None:
+    """The end-of-run summary from the ground truth and the runtime's counters."""
+    from drivers.sim.raycast import RayCaster
+    from drivers.sim.world import load_world
+    from firmware_host.metrics import count_collisions, error_stats, read_truth, true_wall_distance
+
+    truth_path = out / "truth.csv"
+    if not truth_path.exists():
+        print(
+            f"racecar sim: no ground truth was written ({truth_path}); see {out / 'simcar.jsonl'}"
+        )
+        return
+    truth = read_truth(truth_path)
+    world = load_world(args.world)
+    moving = truth.speed > 0.05
+    e = (
+        true_wall_distance(RayCaster(world), truth.x, truth.y, truth.yaw, cfg.follower.side)
+        - cfg.follower.distance
+    )
+    e = e[moving] if moving.any() else e[:0]
+    stats = error_stats(truth.t[moving], e)
+    lat = runtime.stats.latency.summary_ms()
+    print("summary:")
+    print(
+        f"  driven: {truth.t[-1] if len(truth) else 0:.1f} s of sim time, "
+        f"{float(moving.mean()) * 100 if len(truth) else 0:.0f} % of it moving"
+    )
+    print(
+        f"  distance error (truth): mean |e| {stats.mean_abs_error_m:.3f} m, rms {stats.rms_error_m:.3f} m, max {stats.max_error_m:.3f} m"
+    )
+    print(
+        f"  collisions: {count_collisions(truth.collided)}   safety stops: {runtime.stack.safety.stops}"
+    )
+    print(
+        f"  scan -> VESC latency: p50 {lat['p50']} ms, p99 {lat['p99']} ms over {lat['n']} commands"
+    )
+    print(f"  logs: {out / 'runtime.jsonl'}, {out / 'simcar.jsonl'}; truth: {truth_path}")
