@@ -63,7 +63,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from control.messages import Drive, LaserScan
-from control.scan_filter import FilterParams, ScanFilter, Side
+from control.scan_filter import FilterParams, ScanFilter, SectorPoints, Side
 from control.wall_fit import FIT_METHODS, FitParams, WallLine, fit_wall
 
 SPEED_SCHEDULES: tuple[str, ...] = ("none", "steering", "curvature")
@@ -148,6 +148,7 @@ class WallFollower:
         self.fit_params = FitParams(method=p.fit)
         self._rng = np.random.default_rng(p.ransac_seed)
         self.line: WallLine | None = None
+        self.points: SectorPoints | None = None  # the last kept points, for visualisation
         self.error: float | None = None
         self.error_rate = 0.0
         self.integral = 0.0
@@ -176,6 +177,7 @@ class WallFollower:
     def fit(self, scan: LaserScan) -> WallLine | None:
         """Filter and fit one scan; ``None`` (counted) when there is no estimate."""
         pts = self.filter(scan)
+        self.points = pts
         line = None
         if pts is not None:
             line = fit_wall(

@@ -27,6 +27,7 @@ the recording are flushed.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import signal
@@ -54,6 +55,7 @@ from firmware_host.config import Config
 from firmware_host.control_stack import FOLLOWER_SECTOR, SAFETY_SECTOR, ControlStack
 from firmware_host.logs import flush_logs
 from firmware_host.rate_loop import FixedRateLoop
+from firmware_host.recording import Channels
 from firmware_host.sdnotify import SdNotifier, watchdog_interval
 from firmware_host.stats import Histogram, RateMeter
 from firmware_host.teleop import TeleopStats, run_teleop
@@ -171,7 +173,8 @@ class Runtime:
         joystick: JoystickDevice | None = None,
         receiver: VelodyneReceiver | None = None,
         notifier: SdNotifier | None = None,
-        recorder: Any = None,
+        recorder: Channels | None = None,
+        on_exit: tuple[Callable[[], object], ...] = (),
         startup_timeout: float = 5.0,
     ) -> None:
         self.cfg = cfg
@@ -195,6 +198,7 @@ class Runtime:
         )
         self.notifier = notifier if notifier is not None else SdNotifier()
         self.recorder = recorder
+        self._on_exit = on_exit
         self.startup_timeout = startup_timeout
         self.assembler = make_assembler(cfg, self.stack.sectors)
         self.stats = RuntimeStats()
@@ -210,6 +214,7 @@ class Runtime:
         # Test hook: called in the output loop; a test may block here to stall the loop.
         self.tick_hook: Callable[[float], Awaitable[None]] | None = None
         self._cancel: anyio.CancelScope | None = None
+        self._last_telemetry: object = None
 
     # ------------------------------------------------------------------ the send path
 
@@ -269,23 +274,35 @@ class Runtime:
                 self.recorder.scan(scan.stamp, scan)
 
     async def _lidar_task(self) -> None:
-        async for payload, arrival in self.receiver:
-            self.stats.packets.tick()
+        while True:
+            # Whatever is queued is decoded in one vectorised pass; a lone packet is not held.
+            batch = await self.receiver.receive_batch(64)
+            self.stats.packets.tick(len(batch))
             if self.recorder is not None:
-                self.recorder.packet(arrival, payload)
-            self._route(self.assembler.feed(payload, arrival))
+                for payload, arrival in batch:
+                    self.recorder.packet(arrival, payload)
+            if len(batch) == 1:
+                scans = self.assembler.feed(batch[0][0], batch[0][1])
+            else:
+                scans = self.assembler.feed([p for p, _ in batch], [t for _, t in batch])
+            self._route(scans)
 
     async def _follower_task(self) -> None:
         async for scan in self._follower_slot.receive:
             now = anyio.current_time()
             self.stats.follower_scans.tick()
             drive = self.stack.on_side_scan(scan, now)
-            line = self.stack.follower.line
-            if self.recorder is not None and line is not None and drive is not None:
-                self.recorder.wall(now, line.m, line.b, None, None)
-                self.recorder.command(now, "navigation", drive.speed, drive.steering)
             if drive is not None:
                 await self.send_output(now, scan)
+            if self.recorder is not None:
+                # After the frame went out: recording never delays a command.
+                line, pts = self.stack.follower.line, self.stack.follower.points
+                kept = (pts.x, pts.y) if pts is not None else ((), ())
+                if drive is not None and line is not None:
+                    self.recorder.wall(now, line.m, line.b, *kept)
+                    self.recorder.command(now, "navigation", drive.speed, drive.steering)
+                else:
+                    self.recorder.wall(now, None, None, *kept)
 
     async def _safety_task(self) -> None:
         async for scan in self._safety_slot.receive:
@@ -306,9 +323,25 @@ class Runtime:
                     closest=status.closest_range,
                     speed=round(status.speed, 3),
                 )
-            if self.recorder is not None:
-                self.recorder.safety(now, status)
             await self.send_output(now, scan)
+            if self.recorder is not None:
+                self.recorder.safety(
+                    now,
+                    status.state,
+                    status.reason,
+                    status.closest_range,
+                    status.closest_angle,
+                    status.kept_x,
+                    status.kept_y,
+                    cone_half_angle=math.radians(self.cfg.safety.cone_deg) / 2,
+                    zone=(
+                        self.cfg.lidar.mount_x + self.cfg.safety.front_offset,
+                        self.cfg.lidar.mount_x
+                        + self.cfg.safety.front_offset
+                        + status.stop_distance,
+                        self.cfg.safety.half_width,
+                    ),
+                )
 
     async def _output_tick(self, now: float) -> None:
         if self.tick_hook is not None:
@@ -320,6 +353,33 @@ class Runtime:
             self.stats.lidar_stale += 1
             log.warning("safety.state", state=status.state.value, reason=status.reason.value)
         await self.send_output(now)
+        if self.recorder is not None:
+            self._record_telemetry(now)
+
+    def _record_telemetry(self, now: float) -> None:
+        assert self.recorder is not None
+        tel = self.vesc.telemetry
+        if tel is not None and tel is not self._last_telemetry:
+            self._last_telemetry = tel
+            d = dataclasses.asdict(tel)
+            d["speed"] = self.stack.conversion.erpm_to_speed(tel.erpm)
+            self.recorder.telemetry(now, d)
+
+    def _record_joystick(self, now: float) -> None:
+        if self.recorder is None:
+            return
+        js = self.joystick.state
+        self.recorder.joystick(
+            now,
+            {
+                "connected": js.connected,
+                "axes": {str(k): v for k, v in js.axes.items()},
+                "buttons": {str(k): v for k, v in js.buttons.items()},
+                "teleop_gate": self.stack.arbiter.gate("teleop"),
+                "navigation_gate": self.stack.arbiter.gate("navigation"),
+                "estop": self.stack.arbiter.estop,
+            },
+        )
 
     async def _teleop_task(
         self, *, task_status: TaskStatus[None] = anyio.TASK_STATUS_IGNORED
@@ -331,6 +391,7 @@ class Runtime:
             # A gate or e-stop change goes out at once, not at the next output tick.
             pending[0] = True
             pushes.set()
+            self._record_joystick(now)
 
         async def pusher() -> None:
             nonlocal pushes
@@ -475,8 +536,12 @@ class Runtime:
                 traceback="".join(traceback.format_exception(exc)),
             )
         finally:
-            if self.recorder is not None:
-                self.recorder.close()
+            for close in self._on_exit:
+                # Recorder and live view: flushed and closed on every exit path.
+                try:
+                    close()
+                except Exception as exc:  # a failing recorder must not hide the exit code
+                    log.error("runtime.close_failed", error=repr(exc))
             await self.receiver.aclose()
             flush_logs()
         self.exit_code = code

@@ -70,6 +70,7 @@ class VelodyneReceiver:
         self.rcvbuf_bytes_got = 0
         self.local_address: tuple[str, int] | None = None
         self._sock: UDPSocket | None = None
+        self._drain: socket.socket | None = None
         self._next_log = math.inf
         self._last_logged = (0, 0, 0, 0)
 
@@ -93,6 +94,9 @@ class VelodyneReceiver:
         addr = sock.extra(SocketAttribute.local_address)
         self.local_address = (str(addr[0]), int(addr[1]))
         self._sock = sock
+        # asyncio wraps the socket without recvfrom; a dup of the fd (same socket) drains it.
+        self._drain = socket.fromfd(raw.fileno(), raw.family, raw.type)
+        self._drain.setblocking(False)
         self._next_log = anyio.current_time() + self.log_interval
         log.info(
             f"{self.name}_udp_open",
@@ -111,6 +115,9 @@ class VelodyneReceiver:
 
     async def aclose(self) -> None:
         """Close the socket (idempotent)."""
+        if self._drain is not None:
+            self._drain.close()
+            self._drain = None
         if self._sock is not None:
             sock, self._sock = self._sock, None
             await sock.aclose()
@@ -131,17 +138,43 @@ class VelodyneReceiver:
             if got is None:
                 continue  # no datagram before the next summary is due
             payload, (src, _sport) = got
-            arrival = anyio.current_time()
-            self.received += 1
-            self.bytes_received += len(payload)
-            if self.sensor_ip is not None and src != self.sensor_ip:
-                self.dropped_source += 1
-                continue
-            if len(payload) != self.payload_size:
-                self.dropped_size += 1
-                continue
-            self.accepted += 1
-            return payload, arrival
+            if self._accept(payload, src):
+                return payload, anyio.current_time()
+
+    def _accept(self, payload: bytes, src: str) -> bool:
+        """Count one datagram; True if it passes the source and size filters."""
+        self.received += 1
+        self.bytes_received += len(payload)
+        if self.sensor_ip is not None and src != self.sensor_ip:
+            self.dropped_source += 1
+            return False
+        if len(payload) != self.payload_size:
+            self.dropped_size += 1
+            return False
+        self.accepted += 1
+        return True
+
+    async def receive_batch(self, max_packets: int = 64) -> list[tuple[bytes, float]]:
+        """The next accepted datagram plus those already queued (at most ``max_packets``).
+
+        It waits only for the first one; the rest are read without blocking, so a
+        burst is decoded in one vectorised pass and a lone packet is not delayed.
+        """
+        first = await self.receive()
+        out = [first]
+        raw = self._drain
+        assert raw is not None
+        while len(out) < max_packets:
+            try:
+                # The socket is non-blocking (asyncio's); an empty queue raises at once.
+                payload, addr = raw.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                break  # e.g. a queued ICMP error; the next receive() reports real trouble
+            if self._accept(payload, str(addr[0])):
+                out.append((payload, anyio.current_time()))
+        return out
 
     def __aiter__(self) -> AsyncIterator[tuple[bytes, float]]:
         return self._iterate()

@@ -79,3 +79,27 @@ async def test_iteration_and_idle_summary() -> None:
         with anyio.move_on_after(0.2) as scope:
             await rx.receive()
         assert scope.cancelled_caught
+
+
+async def test_receive_batch_drains_the_queue_with_the_same_filters() -> None:
+    payloads, _times = stream(30)
+    async with VelodyneReceiver("127.0.0.1", 0, sensor_ip="127.0.0.1") as rx:
+        assert rx.local_address is not None
+        dest = rx.local_address
+        with _sender("127.0.0.1") as sensor:
+            # Queue a burst (with one wrong-size datagram in it) before reading anything.
+            for i, p in enumerate(payloads):
+                sensor.sendto(p, dest)
+                if i == 10:
+                    sensor.sendto(b"\x01" * 50, dest)
+            got: list[bytes] = []
+            calls = 0
+            with anyio.fail_after(10):
+                while len(got) < len(payloads):
+                    batch = await rx.receive_batch(8)
+                    assert 1 <= len(batch) <= 8
+                    got += [p for p, _t in batch]
+                    calls += 1
+    assert got == payloads  # in order, none lost, none doubled
+    assert calls < len(payloads)  # the burst came out in batches
+    assert rx.dropped_size == 1 and rx.accepted == len(payloads)
