@@ -50,6 +50,10 @@ class LaserScan:
     - ``oldest``: the time of the oldest point used (for data age);
     - ``received``: when the last UDP packet that completed it arrived (for
       latency).
+
+    ``complete`` is False for a scan closed by a timeout before its end arrived
+    (the sensor stopped or packets were lost there): its missing bins read
+    ``inf`` though nothing was measured, so safety must not trust it.
     """
 
     angle_min: float
@@ -62,6 +66,7 @@ class LaserScan:
     range_max: float = float("inf")
     seq: int = 0
     sector: str | None = field(default=None)
+    complete: bool = True
 
     @property
     def angles(self) -> FloatArray:

@@ -81,6 +81,7 @@ class SafetyReason(str, Enum):
     HOLD = "hold"  # clear, but not yet for hold_time
     BLIND_ZONE = "blind_zone"  # an obstacle went below range_min and is not seen past
     NO_SCAN = "no_scan"  # no scan yet, or update() got None
+    INCOMPLETE_SCAN = "incomplete_scan"  # the cone scan was closed by a timeout: bins missing
     STALE_SCAN = "stale_scan"  # the newest scan is older than stale_age
     BAD_SPEED = "bad_speed"  # no finite speed to reason with
 
@@ -229,6 +230,9 @@ class SafetyController:
         p = self.params
         if scan is None:
             return self._stop_now(SafetyReason.NO_SCAN, now)
+        if not scan.complete:
+            # Missing bins read inf (free): an obstacle there would be invisible.
+            return self._stop_now(SafetyReason.INCOMPLETE_SCAN, now)
         self.scans += 1
         stamp = float(scan.stamp)
         if self._last_stamp is None or stamp > self._last_stamp:

@@ -621,6 +621,7 @@ class RotationAssembler:
             range_max=self.projector.range_max,
             seq=w.seq,
             sector=w.name,
+            complete=not timed_out,
         )
         w.seq += 1
         if w.is_rotation:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
@@ -227,6 +228,13 @@ def test_stale_or_missing_scan_means_stop() -> None:
     fresh = SafetyController(P)
     assert fresh.check_stale(0.0).reason is SafetyReason.NO_SCAN
     assert fresh.update(None, None, 0.0, 0.0, True, 0.0).reason is SafetyReason.NO_SCAN
+
+
+def test_incomplete_scan_means_stop() -> None:
+    sc, t = _driving()
+    clear = make_scan([wall(3.0), wall(-3.0)])
+    s = sc.update(dataclasses.replace(_at(clear, t), complete=False), None, t, 1.0, True, 1.0)
+    assert s.state is SafetyState.STOP and s.reason is SafetyReason.INCOMPLETE_SCAN
 
 
 def test_recovers_from_stale_only_after_hold_time() -> None:

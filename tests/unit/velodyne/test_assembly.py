@@ -94,6 +94,7 @@ def test_timeout_closes_a_rotation_with_lost_packets() -> None:
     assert asm.poll(t + 0.1) == []
     scans = asm.poll(t + 0.3)
     assert len(scans) == 1 and scans[0].sector is None
+    assert not scans[0].complete  # its missing bins read inf: safety must not trust it
     assert asm.rotations_timed_out == 1
     assert asm.poll(t + 1.0) == []  # closed once
     assert scans[0].received == pytest.approx(t)
