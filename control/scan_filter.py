@@ -19,6 +19,15 @@ Clean-up, in order:
    ``outlier_k <= 0`` disables this step (the safety controller's default, because a
    small near object *is* an outlier against the far background it stands in front of).
 3. Convert to robot-frame ``x = r cos(theta)``, ``y = r sin(theta)``.
+4. A side filter (``ScanFilter.for_side``) also drops points more than
+   ``opposite_margin`` across the car's centreline on the side *opposite* the followed
+   wall. The report ignores "the data points ... on the opposite side of the car"; its
+   120-degree sweep still reaches 30 degrees past straight ahead, and in a corridor that
+   wedge sees the opposite wall, a second line parallel to the followed one that drags
+   the fit toward the corridor's centre (in the simulated 2.2 m hallway it read the
+   distance 0.3 m long whenever the car was parallel, and the car zig-zagged into the
+   inner wall of the S bend). A front wall keeps its points up to ``opposite_margin``
+   across, so the line still turns into corners.
 
 Fewer than ``min_points`` kept points is "no estimate"; ``ScanFilter`` counts those.
 Everything here is O(n) numpy on the bins of one scan.
@@ -50,6 +59,7 @@ class FilterParams:
     min_points: int = 8
     mad_floor: float = 0.02  # m; below this the spread is sensor noise, not structure
     range_cap: float = 1000.0  # m; hard upper bound whatever the scan's range_max says
+    opposite_margin: float = 0.5  # m; side filters only, see step 4 (inf disables)
 
 
 def side_sector_angles(side: Side, sector_deg: float = 120.0) -> tuple[float, float]:
@@ -164,6 +174,25 @@ def extract_points(scan: LaserScan, lo: float, hi: float, params: FilterParams) 
     )
 
 
+def drop_opposite(pts: SectorPoints, side: Side, margin: float) -> SectorPoints:
+    """``pts`` without the points more than ``margin`` (m) across the centreline from
+    ``side`` (counted as outliers)."""
+    sign = 1.0 if side == "left" else -1.0
+    keep = sign * pts.y >= -margin
+    if keep.all():
+        return pts
+    return SectorPoints(
+        ranges=pts.ranges[keep],
+        angles=pts.angles[keep],
+        x=pts.x[keep],
+        y=pts.y[keep],
+        n_bins=pts.n_bins,
+        n_invalid=pts.n_invalid,
+        n_outliers=pts.n_outliers + int(keep.size - np.count_nonzero(keep)),
+        stamp=pts.stamp,
+    )
+
+
 class ScanFilter:
     """A configured sector filter that counts what it drops.
 
@@ -171,10 +200,13 @@ class ScanFilter:
     ``params.min_points`` are left; ``no_estimate`` counts those scans.
     """
 
-    def __init__(self, lo: float, hi: float, params: FilterParams | None = None) -> None:
+    def __init__(
+        self, lo: float, hi: float, params: FilterParams | None = None, side: Side | None = None
+    ) -> None:
         self.lo = lo
         self.hi = hi
         self.params = params or FilterParams()
+        self.side = side  # set: drop points across the centreline (step 4)
         self.scans = 0
         self.no_estimate = 0
         self.invalid_points = 0
@@ -185,7 +217,7 @@ class ScanFilter:
         """The follower's filter for ``side``, sector width from ``params.sector_deg``."""
         p = params or FilterParams()
         lo, hi = side_sector_angles(side, p.sector_deg)
-        return cls(lo, hi, p)
+        return cls(lo, hi, p, side)
 
     @property
     def sector(self) -> tuple[float, float]:
@@ -195,6 +227,8 @@ class ScanFilter:
     def points(self, scan: LaserScan) -> SectorPoints:
         """The kept points however few (counted like ``__call__``)."""
         pts = extract_points(scan, self.lo, self.hi, self.params)
+        if self.side is not None and pts.n:
+            pts = drop_opposite(pts, self.side, self.params.opposite_margin)
         self.scans += 1
         self.invalid_points += pts.n_invalid
         self.outlier_points += pts.n_outliers

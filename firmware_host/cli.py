@@ -22,6 +22,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "config": ("firmware_host.config_cli", "print the default config or check a config file"),
     "simcar": ("firmware_host.simcar_cli", "run the simulated car alone, as its own process"),
     "lidar": ("firmware_host.lidar_cli", "inspect and export Velodyne captures"),
+    "scenarios": ("firmware_host.scenarios_cli", "run the scenario suites: metrics and reports"),
+    "replay": ("firmware_host.replay_cli", "run the control stack offline on a recording or pcap"),
+    "soak": ("firmware_host.soak_cli", "soak the runtime against the simulated car (RSS, p99)"),
+    "bench": ("firmware_host.bench_cli", "benchmark this computer: latency, CPU, decode vs goals"),
 }
 
 

@@ -8,7 +8,11 @@ reads a clock or touches a device: every method takes ``now``.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
+
+import numpy as np
+import structlog
 
 from control.follower import FollowerParams, WallFollower
 from control.messages import ZERO_DRIVE, Drive, LaserScan
@@ -16,6 +20,8 @@ from control.safety import SafetyController, SafetyParams, SafetyStatus
 from drivers.vesc.ackermann import AckermannConversion, VescCommand
 from firmware_host.arbiter import NAVIGATION, SAFETY, Arbiter, ArbiterOutput, Limits, Transition
 from firmware_host.config import Config
+
+log = structlog.get_logger(__name__)
 
 FOLLOWER_SECTOR = "follower"
 SAFETY_SECTOR = "safety"
@@ -36,8 +42,14 @@ def follower_params(cfg: Config) -> FollowerParams:
 
 
 def safety_params(cfg: Config) -> SafetyParams:
-    """``[safety]`` as the safety controller's parameters."""
-    p: SafetyParams = _pick(SafetyParams, cfg.safety)
+    """``[safety]`` as the safety controller's parameters.
+
+    ``lidar.timeout`` ("s without a scan before safety stops the car") and
+    ``safety.stale_age`` state the same rule; the stricter of the two applies.
+    """
+    p: SafetyParams = _pick(
+        SafetyParams, cfg.safety, stale_age=min(cfg.safety.stale_age, cfg.lidar.timeout)
+    )
     return p
 
 
@@ -64,6 +76,12 @@ def make_arbiter(cfg: Config, on_transition: Any = None) -> Arbiter:
     )
 
 
+def has_returns(scan: LaserScan) -> bool:
+    """Whether ``scan`` holds at least one real return (a finite range above zero)."""
+    r = scan.ranges
+    return bool(np.any(np.isfinite(r) & (r > 0.0)))
+
+
 class ControlStack:
     """Follower, safety controller, arbiter and Ackermann conversion, wired as the runtime runs them."""
 
@@ -74,6 +92,9 @@ class ControlStack:
         self.safety = SafetyController(safety_params(cfg))
         self.conversion = conversion(cfg)
         self.last_output: ArbiterOutput | None = None
+        #: Cone scans with no return at all (ignored by safety; logged once per streak).
+        self.empty_scans = 0
+        self._empty_streak = False
 
     @property
     def sectors(self) -> dict[str, tuple[float, float]]:
@@ -84,7 +105,15 @@ class ControlStack:
         """Follower step: submit to navigation; None (counted) when there is no wall estimate."""
         drive = self.follower.update(scan)
         if drive is not None:
-            self.arbiter.submit(NAVIGATION, drive, now)
+            # A command is only as fresh as the data behind it: it is stamped with the
+            # scan's newest point, so one computed from old data (a sector closed by its
+            # timeout after the LIDAR went silent) expires with that data, not 0.2 s later.
+            stamp = scan.stamp if math.isfinite(scan.stamp) else now
+            self.arbiter.submit(NAVIGATION, drive, min(now, stamp))
+            # While safety is in STOP its zero must outrank this command before it can be
+            # sent: a navigation command that revives (after a LIDAR outage, say) must not
+            # reach the wire in the gap before safety's next scan or tick.
+            self._apply_safety(now)
         return drive
 
     def commanded_speed(self, now: float) -> float:
@@ -101,6 +130,16 @@ class ControlStack:
         speed_fresh: bool = False,
     ) -> SafetyStatus:
         """Safety step on the front cone, using the follower's latest wall line."""
+        if not has_returns(scan):
+            # Every range inf or zero: the sensor saw nothing at all (blinded, or sending
+            # empty packets), which is no data, not a clear path. The scan does not
+            # refresh safety's freshness, so the stale rule stops the car if it persists.
+            self.empty_scans += 1
+            if not self._empty_streak:
+                log.warning("safety.empty_scan", stamp=round(scan.stamp, 4), total=self.empty_scans)
+            self._empty_streak = True
+            return self.on_tick(now)
+        self._empty_streak = False
         status = self.safety.update(
             scan, self.follower.line, now, measured_speed, speed_fresh, self.commanded_speed(now)
         )

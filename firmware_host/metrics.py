@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import csv
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -134,3 +135,163 @@ def count_collisions(collided: Iterable[bool]) -> int:
             n += 1
         prev = bool(c)
     return n
+
+
+# --------------------------------------------------------------------------- scenario metrics
+#
+# Building blocks for the scenario runner (firmware_host.scenarios.metrics): clearance
+# ahead of the car and around it, stops, obstacles entering the path, and multi-trial
+# statistics. All geometry is the simulator's truth.
+
+
+def clearance_ahead(
+    caster: RayCaster,
+    x: float,
+    y: float,
+    yaw: float,
+    t: float,
+    *,
+    front: float,
+    half_width: float,
+    rays: int = 7,
+) -> float:
+    """Free distance (m) ahead of the car's front edge within its swept corridor.
+
+    ``front`` is the front edge's distance ahead of the robot origin, ``half_width``
+    the corridor's half width; ``rays`` parallel horizontal rays leave the front edge
+    across the corridor, straight ahead, and hit walls and (at time ``t``) obstacles.
+    ``inf`` when nothing is within the caster's range.
+    """
+    c, s = math.cos(yaw), math.sin(yaw)
+    best = math.inf
+    for lat in np.linspace(-half_width, half_width, rays):
+        ox = x + c * front - s * lat
+        oy = y + s * front + c * lat
+        r = caster.cast((ox, oy, PROBE_HEIGHT), np.array([yaw]), 0.0, t)
+        best = min(best, float(r[0]))
+    return best
+
+
+def clearance_around(
+    caster: RayCaster,
+    x: float,
+    y: float,
+    yaw: float,
+    t: float,
+    box: tuple[float, float, float, float],
+    rays: int = 72,
+) -> float:
+    """Smallest gap (m) between the car's footprint ``box`` (xmin, xmax, ymin, ymax in the
+    robot frame) and any wall or obstacle, from a horizontal fan cast from the box centre.
+
+    Each ray's range minus the distance from the centre to the box edge along it; exact
+    for a wall or obstacle point on a ray, so it is a (tight) upper bound between rays.
+    """
+    xmin, xmax, ymin, ymax = box
+    cx_l, cy_l = 0.5 * (xmin + xmax), 0.5 * (ymin + ymax)
+    hx, hy = 0.5 * (xmax - xmin), 0.5 * (ymax - ymin)
+    c, s = math.cos(yaw), math.sin(yaw)
+    ox = x + c * cx_l - s * cy_l
+    oy = y + s * cx_l + c * cy_l
+    local = np.linspace(-math.pi, math.pi, rays, endpoint=False)
+    r = caster.cast((ox, oy, PROBE_HEIGHT), yaw + local, 0.0, t)
+    with np.errstate(divide="ignore"):
+        edge = np.minimum(
+            hx / np.maximum(np.abs(np.cos(local)), 1e-12),
+            hy / np.maximum(np.abs(np.sin(local)), 1e-12),
+        )
+    return float(np.min(r - edge))
+
+
+@dataclass(frozen=True)
+class StopEvent:
+    """The car came to rest: when (``t``), after which zero command (``t_command``), where."""
+
+    t: float
+    t_command: float
+    x: float
+    y: float
+    yaw: float
+    speed_at_command: float
+
+
+def find_stops(
+    truth: Truth,
+    command_t: FloatArray,
+    command_speed: FloatArray,
+    *,
+    start: float = 0.0,
+    moving: float = 0.2,
+    rest: float = 0.02,
+) -> list[StopEvent]:
+    """Every time the car comes to rest (speed below ``rest`` m/s after it exceeded
+    ``moving`` m/s) after ``start``, not while it is blocked by a collision.
+
+    ``t_command`` is the last change of the commanded speed from non-zero to zero at
+    or before the rest (the zero that stopped it), or the rest time when none is found.
+    """
+    out: list[StopEvent] = []
+    armed = False
+    cmd_zero = command_speed == 0.0
+    # Times at which the command switched from driving to zero.
+    switch = np.flatnonzero(cmd_zero[1:] & ~cmd_zero[:-1]) + 1
+    switch_t = command_t[switch] if switch.size else np.zeros(0)
+    for i in range(len(truth)):
+        t = float(truth.t[i])
+        if t < start:
+            continue
+        v = float(truth.speed[i])
+        if v > moving:
+            armed = True
+        elif armed and v < rest:
+            armed = False
+            if bool(truth.collided[i]):
+                continue
+            k = int(np.searchsorted(switch_t, t, side="right")) - 1
+            tc = float(switch_t[k]) if k >= 0 else t
+            j = int(np.clip(np.searchsorted(truth.t, tc), 0, len(truth) - 1))
+            out.append(StopEvent(t, tc, float(truth.x[i]), float(truth.y[i]), float(truth.yaw[i]), float(truth.speed[j])))
+    return out
+
+
+def path_entry_time(
+    truth: Truth,
+    obstacles: Iterable[Any],
+    *,
+    start: float,
+    front: float,
+    half_width: float,
+    reach: Callable[[float], float],
+) -> float | None:
+    """First truth time after ``start`` at which an obstacle's circle is in the car's
+    straight corridor ahead (half width ``half_width``), within ``reach(speed)`` of the
+    front edge (``front`` m ahead of the robot origin); None when it never is.
+
+    ``obstacles`` are ``drivers.sim.obstacles.Obstacle`` (anything with ``radius`` and
+    ``position(t)``).
+    """
+    obs = list(obstacles)
+    if not obs:
+        return None
+    for i in range(len(truth)):
+        t = float(truth.t[i])
+        if t < start:
+            continue
+        c, s = math.cos(truth.yaw[i]), math.sin(truth.yaw[i])
+        limit = front + reach(float(truth.speed[i]))
+        for o in obs:
+            ox, oy = o.position(t)
+            dx, dy = ox - truth.x[i], oy - truth.y[i]
+            lon = c * dx + s * dy
+            lat = -s * dx + c * dy
+            if abs(lat) <= half_width + o.radius and front <= lon + o.radius and lon - o.radius <= limit:
+                return t
+    return None
+
+
+def mean_std(values: Sequence[float | None]) -> tuple[float | None, float | None]:
+    """Mean and (population) standard deviation of the finite values; None when there are none."""
+    arr = np.array([v for v in values if v is not None and math.isfinite(v)], dtype=np.float64)
+    if arr.size == 0:
+        return None, None
+    return float(arr.mean()), float(arr.std())

@@ -20,7 +20,10 @@ topic                        schema                      content
 ``/safety/cone``             ``foxglove.SceneUpdate``    the cone, stop zone, kept points
 ``/safety/state``            JSON                        state, reason, closest range/angle
 ``/arbiter/input/<name>``    JSON                        each input's commands
-``/arbiter/output``          JSON                        the output command, active input
+``/arbiter/output``          JSON                        the output command, active input,
+                                                         the step number and its cause
+``/control/steps``           JSON                        each control-stack step, numbered:
+                                                         what replay needs besides packets
 ``/vesc/telemetry``          JSON                        VESC telemetry dict
 ``/joystick``                JSON                        axes, buttons, connected
 ``/health``                  JSON                        the per-second health summary
@@ -84,12 +87,14 @@ TOPIC_CONE = "/safety/cone"
 TOPIC_SAFETY_STATE = "/safety/state"
 TOPIC_INPUT_PREFIX = "/arbiter/input/"
 TOPIC_OUTPUT = "/arbiter/output"
+TOPIC_STEPS = "/control/steps"
 TOPIC_TELEMETRY = "/vesc/telemetry"
 TOPIC_JOYSTICK = "/joystick"
 TOPIC_HEALTH = "/health"
 
 FRAME_ID = "base_link"
 RECORDING_METADATA = "racecar.recording"
+CONFIG_METADATA = "racecar.config"  # {"toml": the runtime's whole config}
 FILE_PREFIX = "racecar"
 VIZ_INSTALL_HINT = "pip install 'racecar[viz]'"
 
@@ -231,6 +236,22 @@ SAFETY_STATE_SCHEMA = _object_schema(
     },
     ["t", "state", "reason"],
 )
+STEP_SCHEMA = _object_schema(
+    "racecar.ControlStep",
+    {
+        "t": _T_PROP,
+        "op": {"type": "integer", "description": "order of the control-stack steps"},
+        "kind": {
+            "type": "string",
+            "enum": ["side", "cone", "tick", "submit", "gate", "estop", "batch"],
+            "description": (
+                "follower scan, safety scan, output tick, an arbiter input, or packets"
+                " fed to the assembler in one call"
+            ),
+        },
+    },
+    ["t", "op", "kind"],
+)
 TELEMETRY_SCHEMA = _object_schema("racecar.VescTelemetry", {"t": _T_PROP}, ["t"])
 JOYSTICK_SCHEMA = _object_schema(
     "racecar.Joystick",
@@ -365,6 +386,7 @@ class Channels:
         self._cone = chans.SceneUpdateChannel(TOPIC_CONE, context=ctx)
         self._safety = fg.Channel(TOPIC_SAFETY_STATE, schema=SAFETY_STATE_SCHEMA, context=ctx).base
         self._output = fg.Channel(TOPIC_OUTPUT, schema=OUTPUT_SCHEMA, context=ctx).base
+        self._steps = fg.Channel(TOPIC_STEPS, schema=STEP_SCHEMA, context=ctx).base
         self._telemetry = fg.Channel(TOPIC_TELEMETRY, schema=TELEMETRY_SCHEMA, context=ctx).base
         self._joystick = fg.Channel(TOPIC_JOYSTICK, schema=JOYSTICK_SCHEMA, context=ctx).base
         self._health = fg.Channel(TOPIC_HEALTH, schema=HEALTH_SCHEMA, context=ctx).base
@@ -581,11 +603,40 @@ class Channels:
         if ch.has_sinks():
             self._log_json(ch, t, {"t": t, "speed": float(speed), "steering": float(steering)})
 
-    def output(self, t: float, speed: float, steering: float, active: str | None) -> None:
-        """The arbiter's output command and the input that won (``None``: no live input)."""
+    def output(
+        self,
+        t: float,
+        speed: float,
+        steering: float,
+        active: str | None,
+        extra: Mapping[str, Any] | None = None,
+    ) -> None:
+        """The arbiter's output command and the input that won (``None``: no live input).
+
+        ``extra`` goes into the message too: the runtime adds ``op`` (the step number),
+        ``cause`` (``side``, ``cone``, ``tick``, ``joystick``), the causing scan's ``seq``
+        and ``sent`` (False when the VESC transport dropped the frame).
+        """
         if self._output.has_sinks():
             body = {"t": t, "speed": float(speed), "steering": float(steering), "active": active}
+            if extra:
+                body.update(extra)
             self._log_json(self._output, t, body)
+
+    def step(self, t: float, op: int, kind: str, d: Mapping[str, Any] | None = None) -> None:
+        """One control-stack step ``op`` of ``kind`` at ``t`` (``/control/steps``).
+
+        With the raw packets these are every input of the control stack, so replay
+        repeats the run's steps in the run's order; see ``docs/recording.md``.
+        """
+        if self._steps.has_sinks():
+            body: dict[str, Any] = {"t": t, "op": op, "kind": kind}
+            if d:
+                body.update(d)
+            self._log_json(self._steps, t, body)
+
+    def add_metadata(self, name: str, values: Mapping[str, str]) -> None:
+        """A metadata record for the recording; the live view has nowhere to put it."""
 
     def telemetry(self, t: float, d: Mapping[str, Any]) -> None:
         """A VESC telemetry sample (any JSON-able dict)."""
@@ -785,6 +836,7 @@ class Recorder(Channels):
         self._file: _QueuedFile | None = None
         self._last_flush = self.anchor.mono
         self._bytes_closed = 0
+        self._metadata: dict[str, dict[str, str]] = {}
         directory.mkdir(parents=True, exist_ok=True)
         stamp = datetime.fromtimestamp(self.anchor.wall_ns / 1e9, tz=timezone.utc).strftime(
             "%Y%m%dT%H%M%SZ"
@@ -883,6 +935,8 @@ class Recorder(Channels):
                     "clock": "log_time = anchor_wall_ns + (t - anchor_mono) * 1e9",
                 },
             )
+            for name, values in self._metadata.items():
+                writer.write_metadata(name, values)
         except BaseException:
             self._disk.close(fh, fsync=False)
             raise
@@ -947,6 +1001,17 @@ class Recorder(Channels):
             self._stop_recording(f"the disk is too slow: {disk.backlog} bytes queued")
 
     # ----------------------------------------------------------------- public
+
+    def add_metadata(self, name: str, values: Mapping[str, str]) -> None:
+        """Write a metadata record now, and into every file the recording rotates to.
+
+        The runtime stores its config this way (``racecar.config``), so replay uses the
+        settings the run used.
+        """
+        record = {str(k): str(v) for k, v in values.items()}
+        self._metadata[name] = record
+        if self._writer is not None:
+            self._writer.write_metadata(name, record)
 
     @property
     def active(self) -> bool:

@@ -339,13 +339,35 @@ def summarize_recording(path: str | os.PathLike[str]) -> RecordingSummary:
     return summary
 
 
-def _metadata_linear(f: IO[bytes]) -> list[dict[str, str]]:
+def _metadata_linear(f: IO[bytes], name: str = RECORDING_METADATA) -> list[dict[str, str]]:
     mcap = _mcap()
     out: list[dict[str, str]] = []
     try:
         for record in mcap.stream_reader.StreamReader(f, record_size_limit=None).records:
-            if isinstance(record, mcap.records.Metadata) and record.name == RECORDING_METADATA:
+            if isinstance(record, mcap.records.Metadata) and record.name == name:
                 out.append(dict(record.metadata))
     except mcap.exceptions.EndOfFile:
         pass
+    return out
+
+
+def read_metadata(path: str | os.PathLike[str], name: str) -> list[dict[str, str]]:
+    """Every metadata record called ``name`` in one recording's files, in file order.
+
+    A complete file is read through its summary's index; a truncated one linearly.
+    """
+    mcap = _mcap()
+    out: list[dict[str, str]] = []
+    for file in recording_files(path):
+        with open(file, "rb") as f:
+            try:
+                reader = mcap.reader.SeekingReader(f)
+                s = reader.get_summary()
+                if s is None or s.statistics is None:
+                    raise ValueError("no summary")
+                out.extend(dict(m.metadata) for m in reader.iter_metadata() if m.name == name)
+                continue
+            except Exception:  # any damage at the end: read the file through instead
+                f.seek(0)
+            out.extend(_metadata_linear(f, name))
     return out

@@ -35,14 +35,14 @@ import sys
 import traceback
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import anyio
 import structlog
 from anyio.abc import TaskStatus
 from anyio.streams.memory import MemoryObjectReceiveStream, MemoryObjectSendStream
 
-from control.messages import LaserScan
+from control.messages import Drive, LaserScan
 from drivers.joystick import JoystickDevice
 from drivers.velodyne.assembly import LaserScanProjector, MountPose, RotationAssembler
 from drivers.velodyne.udp import VelodyneReceiver
@@ -50,12 +50,12 @@ from drivers.vesc.ackermann import VescCommand
 from drivers.vesc.can_transport import VescCanTransport
 from drivers.vesc.serial_transport import VescSerialTransport
 from drivers.vesc.transport import VescTransport
-from firmware_host.arbiter import Transition
-from firmware_host.config import Config
+from firmware_host.arbiter import Arbiter, Transition
+from firmware_host.config import Config, to_toml
 from firmware_host.control_stack import FOLLOWER_SECTOR, SAFETY_SECTOR, ControlStack
 from firmware_host.logs import flush_logs
 from firmware_host.rate_loop import FixedRateLoop
-from firmware_host.recording import Channels
+from firmware_host.recording import CONFIG_METADATA, Channels
 from firmware_host.sdnotify import SdNotifier, watchdog_interval
 from firmware_host.stats import Histogram, RateMeter
 from firmware_host.teleop import TeleopStats, run_teleop
@@ -143,6 +143,41 @@ class LatestSlot:
         self.published += 1
 
 
+class _NumberedArbiter:
+    """The arbiter as the teleop task sees it while recording.
+
+    Each gate, e-stop and teleop submit is numbered like the runtime's other control
+    steps and queued for ``/control/steps`` (logged after the next VESC write), so replay
+    applies them in the run's order. Everything else goes to the real arbiter.
+    """
+
+    def __init__(self, runtime: Runtime) -> None:
+        self._rt = runtime
+        self._arbiter = runtime.stack.arbiter
+
+    def _queue(self, now: float, kind: str, d: dict[str, Any]) -> None:
+        rec = self._rt.recorder
+        if rec is not None:
+            self._rt._defer(rec.step, now, self._rt._next_op(), kind, d)
+
+    def submit(self, name: str, drive: Drive, now: float) -> None:
+        self._queue(
+            now, "submit", {"input": name, "speed": drive.speed, "steering": drive.steering}
+        )
+        self._arbiter.submit(name, drive, now)
+
+    def set_gate(self, name: str, enabled: bool, now: float, reason: str) -> None:
+        self._queue(now, "gate", {"input": name, "enabled": enabled, "reason": reason})
+        self._arbiter.set_gate(name, enabled, now, reason)
+
+    def set_estop(self, active: bool, now: float, reason: str) -> None:
+        self._queue(now, "estop", {"active": active, "reason": reason})
+        self._arbiter.set_estop(active, now, reason)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._arbiter, name)
+
+
 @dataclass
 class RuntimeStats:
     """What the health summary reports."""
@@ -213,35 +248,85 @@ class Runtime:
         self.ready = anyio.Event()
         # Test hook: called in the output loop; a test may block here to stall the loop.
         self.tick_hook: Callable[[float], Awaitable[None]] | None = None
+        # Benchmark hook: frame_hook(scan or None, write time) after every frame written.
+        self.frame_hook: Callable[[LaserScan | None, float], None] | None = None
         self._cancel: anyio.CancelScope | None = None
         self._last_telemetry: object = None
+        # Control-stack steps are numbered so replay can repeat them in this order.
+        # Recording (all but the raw packets) is queued and done by the recorder task,
+        # which runs once the control tasks have yielded: it never delays a write.
+        self._ops = 0
+        self._deferred: list[Callable[[], object]] = []
+        self._recorder_wake = anyio.Event()
 
     # ------------------------------------------------------------------ the send path
 
-    async def send_output(self, now: float, scan: LaserScan | None = None) -> None:
+    async def send_output(
+        self, now: float, scan: LaserScan | None = None, *, cause: str | None = None
+    ) -> None:
         """Compute the arbiter's output at ``now`` and write it to the VESC.
 
         ``scan`` is the scan that caused it, for the latency histograms. The
         lock keeps outputs in order: a later decision never goes out before an
-        earlier one.
+        earlier one. ``cause`` (``side``, ``cone``, ``tick``, ``joystick``) is
+        recorded with the output, for replay.
         """
         async with self._send_lock:
+            op = self._next_op()
             out, command = self.stack.output(now)
             written = await self.vesc.send(command)
         if written is None:
             self.stats.commands_dropped += 1
-            return
-        self.stats.frames.tick()
-        if scan is not None:
-            self.stats.latency.add(written - scan.received)
-            self.stats.data_age.add(written - scan.oldest)
+        else:
+            self.stats.frames.tick()
+            if self.frame_hook is not None:
+                self.frame_hook(scan, written)
+            if scan is not None:
+                self.stats.latency.add(written - scan.received)
+                self.stats.data_age.add(written - scan.oldest)
         if self.recorder is not None:
-            self.recorder.output(now, out.drive.speed, out.drive.steering, out.active)
+            # Also when the frame was dropped: the arbiter's limits stage moved on anyway.
+            self._defer(
+                self.recorder.output,
+                now,
+                out.drive.speed,
+                out.drive.steering,
+                out.active,
+                {
+                    "op": op,
+                    "cause": cause,
+                    "seq": scan.seq if scan is not None else None,
+                    "sent": written is not None,
+                },
+            )
+
+    def _next_op(self) -> int:
+        self._ops += 1
+        return self._ops
+
+    def _defer(self, record: Callable[..., object], *args: Any) -> None:
+        self._deferred.append(functools.partial(record, *args))
+        self._recorder_wake.set()
+
+    def _flush_deferred(self) -> None:
+        deferred, self._deferred = self._deferred, []
+        for record in deferred:
+            record()
+
+    async def _recorder_task(self) -> None:
+        while True:
+            await self._recorder_wake.wait()
+            self._recorder_wake = anyio.Event()
+            self._flush_deferred()
 
     async def send_zero(self, reason: str) -> None:
         """Send the stop command, shielded from cancellation and bounded in time."""
         command: VescCommand = self.stack.zero_command()
+        written: float | None = None
         with anyio.CancelScope(shield=True), anyio.move_on_after(0.5) as scope:
+            # A start-up failure elsewhere (the LIDAR port) can come before the VESC's
+            # handshake: wait for it within the bound, so the zero still goes out.
+            await self.vesc.wait_connected()
             async with self._send_lock:
                 written = await self.vesc.send(command)
         log.warning(
@@ -254,8 +339,11 @@ class Runtime:
 
     def _on_transition(self, t: Transition) -> None:
         if self.recorder is not None:
-            self.recorder.health(
-                t.time, {"transition": t.reason, "previous": t.previous, "active": t.active}
+            # Called inside stack.output, before the write: logged after it.
+            self._defer(
+                self.recorder.health,
+                t.time,
+                {"transition": t.reason, "previous": t.previous, "active": t.active},
             )
 
     # ------------------------------------------------------------------ tasks
@@ -271,7 +359,7 @@ class Runtime:
                 self._follower_slot.publish(scan)
                 self._safety_slot.publish(scan)
             if self.recorder is not None and scan.sector is None:
-                self.recorder.scan(scan.stamp, scan)
+                self._defer(self.recorder.scan, scan.stamp, scan)
 
     async def _lidar_task(self) -> None:
         while True:
@@ -285,24 +373,37 @@ class Runtime:
                 scans = self.assembler.feed(batch[0][0], batch[0][1])
             else:
                 scans = self.assembler.feed([p for p, _ in batch], [t for _, t in batch])
+                if self.recorder is not None:
+                    # Replay feeds these packets together too: a batch is one feed call.
+                    self._defer(
+                        self.recorder.step,
+                        batch[-1][1],
+                        self._ops,
+                        "batch",
+                        {"first": self.recorder.packet_seq - len(batch), "count": len(batch)},
+                    )
             self._route(scans)
 
     async def _follower_task(self) -> None:
         async for scan in self._follower_slot.receive:
             now = anyio.current_time()
             self.stats.follower_scans.tick()
+            op = self._next_op()
             drive = self.stack.on_side_scan(scan, now)
             if drive is not None:
-                await self.send_output(now, scan)
+                await self.send_output(now, scan, cause="side")
             if self.recorder is not None:
                 # After the frame went out: recording never delays a command.
+                rec = self.recorder
+                step = {"sector": scan.sector, "seq": scan.seq, "stamp": scan.stamp}
+                self._defer(rec.step, now, op, "side", step)
                 line, pts = self.stack.follower.line, self.stack.follower.points
                 kept = (pts.x, pts.y) if pts is not None else ((), ())
                 if drive is not None and line is not None:
-                    self.recorder.wall(now, line.m, line.b, *kept)
-                    self.recorder.command(now, "navigation", drive.speed, drive.steering)
+                    self._defer(rec.wall, now, line.m, line.b, *kept)
+                    self._defer(rec.command, now, "navigation", drive.speed, drive.steering)
                 else:
-                    self.recorder.wall(now, None, None, *kept)
+                    self._defer(rec.wall, now, None, None, *kept)
 
     async def _safety_task(self) -> None:
         async for scan in self._safety_slot.receive:
@@ -314,6 +415,7 @@ class Runtime:
                 self.stack.conversion.erpm_to_speed(tel.erpm) if tel is not None else math.nan
             )
             before = self.stack.safety.state
+            op = self._next_op()
             status = self.stack.on_cone_scan(scan, now, measured, fresh)
             if status.state is not before:
                 log.info(
@@ -323,37 +425,59 @@ class Runtime:
                     closest=status.closest_range,
                     speed=round(status.speed, 3),
                 )
-            await self.send_output(now, scan)
+            await self.send_output(now, scan, cause="cone")
             if self.recorder is not None:
-                self.recorder.safety(
+                # The speed safety used is an input replay cannot rebuild from the packets.
+                self._defer(
+                    self.recorder.step,
                     now,
-                    status.state,
-                    status.reason,
-                    status.closest_range,
-                    status.closest_angle,
-                    status.kept_x,
-                    status.kept_y,
-                    cone_half_angle=math.radians(self.cfg.safety.cone_deg) / 2,
-                    zone=(
-                        self.cfg.lidar.mount_x + self.cfg.safety.front_offset,
-                        self.cfg.lidar.mount_x
-                        + self.cfg.safety.front_offset
-                        + status.stop_distance,
-                        self.cfg.safety.half_width,
-                    ),
+                    op,
+                    "cone",
+                    {
+                        "sector": scan.sector,
+                        "seq": scan.seq,
+                        "stamp": scan.stamp,
+                        "measured_speed": measured,
+                        "speed_fresh": fresh,
+                    },
+                )
+                self._defer(
+                    functools.partial(
+                        self.recorder.safety,
+                        now,
+                        status.state,
+                        status.reason,
+                        status.closest_range,
+                        status.closest_angle,
+                        status.kept_x,
+                        status.kept_y,
+                        cone_half_angle=math.radians(self.cfg.safety.cone_deg) / 2,
+                        zone=(
+                            self.cfg.lidar.mount_x + self.cfg.safety.front_offset,
+                            self.cfg.lidar.mount_x
+                            + self.cfg.safety.front_offset
+                            + status.stop_distance,
+                            self.cfg.safety.half_width,
+                        ),
+                    )
                 )
 
     async def _output_tick(self, now: float) -> None:
         if self.tick_hook is not None:
             await self.tick_hook(now)
+        op = self._next_op()
+        # How many packets the assembler had when it was polled (the lidar task may feed
+        # more while this tick awaits its write).
+        packets = self.recorder.packet_seq if self.recorder is not None else 0
         self._route(self.assembler.poll(now))
         before = self.stack.safety.state
         status = self.stack.on_tick(now)
         if status.state is not before:
             self.stats.lidar_stale += 1
             log.warning("safety.state", state=status.state.value, reason=status.reason.value)
-        await self.send_output(now)
+        await self.send_output(now, cause="tick")
         if self.recorder is not None:
+            self._defer(self.recorder.step, now, op, "tick", {"packets": packets})
             self._record_telemetry(now)
 
     def _record_telemetry(self, now: float) -> None:
@@ -363,13 +487,14 @@ class Runtime:
             self._last_telemetry = tel
             d = dataclasses.asdict(tel)
             d["speed"] = self.stack.conversion.erpm_to_speed(tel.erpm)
-            self.recorder.telemetry(now, d)
+            self._defer(self.recorder.telemetry, now, d)
 
     def _record_joystick(self, now: float) -> None:
         if self.recorder is None:
             return
         js = self.joystick.state
-        self.recorder.joystick(
+        self._defer(
+            self.recorder.joystick,
             now,
             {
                 "connected": js.connected,
@@ -400,7 +525,11 @@ class Runtime:
                 pushes = anyio.Event()
                 if pending[0]:
                     pending[0] = False
-                    await self.send_output(anyio.current_time())
+                    now = anyio.current_time()
+                    # A gate that just opened makes navigation live at once: safety's STOP
+                    # zero must outrank it before this output, not at the next scan or tick.
+                    self.stack.on_tick(now)
+                    await self.send_output(now, cause="joystick")
 
         async with anyio.create_task_group() as tg:
             tg.start_soon(pusher)
@@ -409,7 +538,9 @@ class Runtime:
                 functools.partial(
                     run_teleop,
                     self.joystick,
-                    self.stack.arbiter,
+                    self.stack.arbiter
+                    if self.recorder is None
+                    else cast(Arbiter, _NumberedArbiter(self)),
                     self.cfg.joystick,
                     on_change=on_change,
                     stats=self.teleop_stats,
@@ -425,7 +556,7 @@ class Runtime:
             log.info("health", **summary)
             self.notifier.status(self.status_line(summary))
             if self.recorder is not None:
-                self.recorder.health(anyio.current_time(), summary)
+                self._defer(self.recorder.health, anyio.current_time(), summary)
 
     def healthy(self, now: float) -> bool:
         """The control path is alive: the output loop ticked within a few periods."""
@@ -520,6 +651,11 @@ class Runtime:
     async def run(self) -> int:
         """Run until a signal (exit 0) or a fault (exit 1). Never raises."""
         code = EXIT_FAULT
+        if self.recorder is not None:
+            try:  # replay uses the settings this run used
+                self.recorder.add_metadata(CONFIG_METADATA, {"toml": to_toml(self.cfg)})
+            except Exception as exc:  # a recorder problem never stops the car
+                log.error("recording.metadata_failed", error=repr(exc))
         try:
             async with anyio.create_task_group() as outer:
                 outer.start_soon(self.vesc.run)
@@ -536,6 +672,10 @@ class Runtime:
                 traceback="".join(traceback.format_exception(exc)),
             )
         finally:
+            try:
+                self._flush_deferred()  # the last steps, before the recorder closes
+            except Exception as exc:
+                log.error("runtime.close_failed", error=repr(exc))
             for close in self._on_exit:
                 # Recorder and live view: flushed and closed on every exit path.
                 try:
@@ -562,6 +702,8 @@ class Runtime:
             tg.start_soon(self._safety_task)
             tg.start_soon(self.output_loop.run, self._output_tick)
             tg.start_soon(self._health_task)
+            if self.recorder is not None:
+                tg.start_soon(self._recorder_task)
             interval = watchdog_interval()
             if interval is not None:
                 tg.start_soon(self._watchdog_task, interval)

@@ -2,6 +2,7 @@
 
   racecar sim                      30 s of wall following on hallway_loop
   racecar sim --side left --speed 0.5 --distance 0.8 --duration 60
+  racecar sim --record --viz       record to the --out directory and watch in Foxglove
 
 It starts the simulated car (``racecar simcar``) as its own process, with its
 VESC on a pty, its Velodyne on loopback UDP and a scripted joystick on a FIFO
@@ -26,6 +27,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from firmware_host.config import Config, default_sim_config, load_config, replace
+from firmware_host.run_cli import OutputError, RunOutputs, add_output_arguments, open_outputs
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -58,6 +60,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--script", default="0.5 hold RB", help="joystick script (default: hold RB from 0.5 s)"
     )
     parser.add_argument("--seed", type=int, default=1, help="seed of the simulated sensor's flaws")
+    add_output_arguments(parser, "the run's --out directory")
 
 
 def free_udp_port() -> int:
@@ -176,6 +179,15 @@ def run(args: argparse.Namespace) -> int:
     print(f"  logs: {out}")
     with (out / "runtime.jsonl").open("w") as log_file, (out / "simcar.jsonl").open("w") as car_out:
         configure_logging(args.log_level or cfg.logging.level, "json", stream=log_file)
+        try:
+            outputs = open_outputs(cfg, args.record, args.viz, default_dir=str(out))
+        except OutputError as exc:
+            print(f"racecar sim: {exc}", file=sys.stderr)
+            return 2
+        if outputs.recorder is not None:
+            print(f"  recording: {outputs.recorder.current_file}")
+        if outputs.view is not None:
+            print(f"  live view: {outputs.view.url} (layout docs/foxglove/racecar-layout.json)")
         # The car runs longer than the drive so that the runtime's last zero reaches it.
         car = subprocess.Popen(
             simcar_command(args, out, port, config_path, args.duration + 30.0),
@@ -185,8 +197,9 @@ def run(args: argparse.Namespace) -> int:
         )
         runtime: Any = None
         try:
-            code, runtime = anyio.run(_run_sim, args, cfg, car)
+            code, runtime = anyio.run(_run_sim, args, outputs.cfg, car, outputs)
         finally:
+            outputs.close()
             if car.poll() is None:
                 car.send_signal(signal.SIGTERM)
             try:
@@ -196,18 +209,29 @@ def run(args: argparse.Namespace) -> int:
                 car.wait()
     if runtime is not None:
         print_summary(args, cfg, out, runtime)
+    if outputs.recorder is not None:
+        files = ", ".join(str(f) for f in outputs.recorder.files)
+        print(f"  recording: {files} (replay: racecar replay {outputs.recorder.directory})")
     return int(code)
 
 
 async def _run_sim(
-    args: argparse.Namespace, cfg: Config, car: subprocess.Popen[bytes]
+    args: argparse.Namespace,
+    cfg: Config,
+    car: subprocess.Popen[bytes],
+    outputs: RunOutputs | None = None,
 ) -> tuple[int, Any]:
     import anyio
 
     from firmware_host.runtime import Runtime
 
     status = StatusLine(sys.stdout)
-    runtime = Runtime(cfg, startup_timeout=20.0)
+    runtime = Runtime(
+        cfg,
+        startup_timeout=20.0,
+        recorder=outputs.channels if outputs is not None else None,
+        on_exit=outputs.on_exit if outputs is not None else (),
+    )
     code = 1
     try:
         async with anyio.create_task_group() as tg:
@@ -233,7 +257,9 @@ async def _run_sim(
                     err = runtime.stack.follower.error
                     status.show(
                         t,
-                        f"t={t:5.1f}s  speed={speed:5.2f} m/s  error="
+                        f"t={t:5.1f}s  speed="
+                        + (f"{speed:5.2f}" if math.isfinite(speed) else "  n/a")
+                        + " m/s  error="
                         + (f"{err:+.3f} m" if err is not None else "  n/a  ")
                         + f"  active={runtime.stack.arbiter.active or 'none':10s}"
                         f"  safety={runtime.stack.safety.state.value}",
@@ -281,6 +307,7 @@ def print_summary(args: argparse.Namespace, cfg: Config, out: Path, runtime: Any
         f"  collisions: {count_collisions(truth.collided)}   safety stops: {runtime.stack.safety.stops}"
     )
     print(
-        f"  scan -> VESC latency: p50 {lat['p50']} ms, p99 {lat['p99']} ms over {lat['n']} commands"
+        f"  scan -> VESC latency: p50 {lat['p50']:.1f} ms, p99 {lat['p99']:.1f} ms "
+        f"over {lat['n']} commands"
     )
     print(f"  logs: {out / 'runtime.jsonl'}, {out / 'simcar.jsonl'}; truth: {truth_path}")

@@ -93,6 +93,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--dropout", type=float, help="fraction of LIDAR records with no return (default 0.2)"
     )
     parser.add_argument("--noise", type=float, help="LIDAR range noise sigma in m (default 0.01)")
+    parser.add_argument(
+        "--return-mode",
+        choices=("strongest", "last", "dual"),
+        default="strongest",
+        help="LIDAR return mode; dual sends 1508 packets/s like a VLP-16 in dual mode",
+    )
 
 
 def build_options(args: argparse.Namespace, cfg: Config, **overrides: Any) -> Any:
@@ -128,6 +134,7 @@ def build_options(args: argparse.Namespace, cfg: Config, **overrides: Any) -> An
         flaws=flaws,
         seed=args.seed,
         conversion=conversion(cfg),
+        lidar_return_mode=getattr(args, "return_mode", "strongest"),
     )
     for k, v in overrides.items():
         setattr(opts, k, v)

@@ -61,6 +61,7 @@ class SimCarOptions:
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     physics_hz: float = 500.0
     truth_hz: float = 100.0
+    lidar_return_mode: str = "strongest"  # or "last", or "dual" (1508 packets/s)
 
 
 class SimCar:
@@ -79,6 +80,14 @@ class SimCar:
             mount=opts.mount,
             flaws=opts.flaws,
             seed=opts.seed,
+        )
+        # Built here so a benchmark can hook its ``on_send`` before ``run``.
+        self.sender = SimLidarSender(
+            self.lidar,
+            opts.lidar_to[0],
+            opts.lidar_to[1],
+            clock=self.now,
+            return_mode=opts.lidar_return_mode,
         )
         self.collisions = 0
 
@@ -135,8 +144,7 @@ class SimCar:
         try:
             async with anyio.create_task_group() as tg:
                 tg.start_soon(self._physics, truth)
-                sender = SimLidarSender(self.lidar, o.lidar_to[0], o.lidar_to[1], clock=self.now)
-                tg.start_soon(sender.run)
+                tg.start_soon(self.sender.run)
                 if o.vesc_pty is not None:
                     pty = SimVescPty(self.vesc, link=o.vesc_pty)
                     pty.open()

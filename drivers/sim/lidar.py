@@ -10,20 +10,30 @@ own sim clock so the LIDAR, the vehicle and the truth file share one time base).
 
 A refused send (nothing listening yet on loopback) is counted and ignored: like the real
 sensor, the simulated one keeps streaming whether anyone listens or not.
+
+``return_mode="dual"`` sends dual-return packets, as a VLP-16 in dual mode does (1508
+packets/s): each simulated packet's 12 blocks become two packets of six block pairs (last
+and strongest return, equal since the model has one return per ray), the second half a
+packet period after the first. ``on_send(packet, t)`` (optional) is called after every
+datagram sent, with the process time; the benchmark uses it to time the path to the VESC.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 
 import anyio
+import numpy as np
 import structlog
 
 from drivers.sim.lidar_model import SimPacket, VLP16Model
-from drivers.velodyne.codec import encode_packet
+from drivers.velodyne.codec import ReturnMode, encode_packet
 
 log = structlog.get_logger(__name__)
+
+_RETURN_MODES: dict[str, ReturnMode] = {"strongest": "strongest", "last": "last", "dual": "dual"}
 
 
 class SimLidarSender:
@@ -50,9 +60,11 @@ class SimLidarSender:
         self.host = host
         self.port = int(port)
         self._clock = clock
-        if return_mode != "strongest" and return_mode != "last":
-            raise ValueError("the simulated sensor sends single returns: 'strongest' or 'last'")
+        if return_mode not in _RETURN_MODES:
+            raise ValueError("return_mode must be 'strongest', 'last' or 'dual'")
         self.return_mode = return_mode
+        # Called as on_send(packet, process_time) after each datagram is sent.
+        self.on_send: Callable[[SimPacket, float], None] | None = None
         self.log_interval = float(log_interval)
         self.max_backlog = float(max_backlog)
         self.sent = 0
@@ -66,8 +78,31 @@ class SimLidarSender:
             pkt.distance_m,
             timestamp_us=pkt.timestamp_us,
             model=self.model.spec,
-            return_mode="last" if self.return_mode == "last" else "strongest",
+            return_mode=_RETURN_MODES[self.return_mode],
         )
+
+    def split(self, packets: Iterable[SimPacket]) -> list[SimPacket]:
+        """The packets as sent: unchanged, or in dual mode two per simulated packet."""
+        if self.return_mode != "dual":
+            return list(packets)
+        half = 0.5 * self.model.period
+        half_us = round(half * 1e6)
+        out: list[SimPacket] = []
+        for p in packets:
+            for k in (0, 1):
+                blocks = slice(6 * k, 6 * k + 6)
+                out.append(
+                    dataclasses.replace(
+                        p,
+                        # Block pairs: (last, strongest) at one azimuth, the same range.
+                        azimuth_deg=np.repeat(p.azimuth_deg[blocks], 2),
+                        distance_m=np.repeat(p.distance_m[blocks], 2, axis=0),
+                        timestamp_us=p.timestamp_us + k * half_us,
+                        t_send=p.t_send + k * half,
+                        t=p.t + k * half,
+                    )
+                )
+        return out
 
     async def run(self, duration: float | None = None) -> None:
         """Send packets until cancelled (or for ``duration`` seconds of sim time)."""
@@ -93,7 +128,7 @@ class SimLidarSender:
                     # Stalled (suspended, debugger): drop the backlog instead of a flood.
                     dropped = self.model.skip_until(now - self.max_backlog)
                     log.warning("sim.lidar.stalled", behind_s=behind, dropped=dropped)
-                held.extend(self.model.packets_until(now))
+                held.extend(self.split(self.model.packets_until(now)))
                 while held and held[0].t_send <= now:
                     pkt = held.popleft()
                     if now - pkt.t_send > 0.005:
@@ -101,6 +136,8 @@ class SimLidarSender:
                     try:
                         await sock.send(self.encode(pkt))
                         self.sent += 1
+                        if self.on_send is not None:
+                            self.on_send(pkt, anyio.current_time())
                     except OSError:
                         # ECONNREFUSED from an earlier datagram's ICMP: nobody listens yet.
                         self.send_errors += 1

@@ -263,6 +263,30 @@ def test_rotation_by_size_keeps_every_packet_in_order(tmp_path: Path) -> None:
     assert recording_files(tmp_path / session) == files
 
 
+def test_metadata_and_the_step_log_reach_every_rotated_file(tmp_path: Path) -> None:
+    from firmware_host.recording import CONFIG_METADATA, TOPIC_STEPS
+    from firmware_host.recording_reader import read_metadata
+
+    rng = np.random.default_rng(3)
+    with Recorder.open(tmp_path, max_file_mb=0.25, mono_now=T0) as r:
+        r.add_metadata(CONFIG_METADATA, {"toml": "[follower]\nkp = 1.5\n"})
+        for k in range(900):
+            r.packet(T0 + k * 0.001, fake_packet(k, rng))
+            if k % 50 == 0:
+                r.step(T0 + k * 0.001, k, "tick", {"packets": k + 1})
+                r.output(T0 + k * 0.001, 0.5, -0.0, None, {"op": k + 1, "cause": "tick"})
+    files = recording_files(tmp_path)
+    assert len(files) >= 3
+    for f in files:  # every file says how the run was configured
+        assert read_metadata(f, CONFIG_METADATA) == [{"toml": "[follower]\nkp = 1.5\n"}]
+    steps = list(read_json(tmp_path, TOPIC_STEPS))
+    assert [d["op"] for d in steps] == list(range(0, 900, 50))
+    assert steps[0] == {"t": T0, "op": 0, "kind": "tick", "packets": 1}
+    outs = list(read_json(tmp_path, TOPIC_OUTPUT))
+    assert outs[0]["cause"] == "tick" and outs[0]["op"] == 1 and outs[0]["active"] is None
+    assert math.copysign(1.0, outs[0]["steering"]) == -1.0  # floats survive bit for bit
+
+
 def test_directory_with_two_recordings_is_refused(tmp_path: Path) -> None:
     for _ in range(2):
         with Recorder.open(tmp_path, mono_now=T0) as r:

@@ -130,3 +130,16 @@ def test_cartesian_conversion() -> None:
     pts = extract_points(scan, -math.pi, math.pi, FilterParams(outlier_k=0.0))
     np.testing.assert_allclose(pts.x, [0.0, 2.0, 0.0], atol=1e-12)
     np.testing.assert_allclose(pts.y, [-2.0, 0.0, 2.0], atol=1e-12)
+
+
+def test_side_filter_drops_the_opposite_wall() -> None:
+    # A 2.2 m corridor: the right sector's front wedge (0..+30 deg) sees the left wall.
+    scan = make_scan([wall(-1.0), wall(1.2)])
+    pts = ScanFilter.for_side("right")(scan)
+    assert pts is not None
+    assert float(pts.y.max()) <= 0.5
+    assert pts.n_outliers > 0
+    kept = ScanFilter.for_side("right", FilterParams(opposite_margin=math.inf))(scan)
+    assert kept is not None and float(kept.y.max()) > 1.1
+    left = ScanFilter.for_side("left")(scan)
+    assert left is not None and float(left.y.min()) >= -0.5

@@ -65,7 +65,9 @@ def test_line_rotates_toward_the_front_wall_in_a_corner(method: str, side: str) 
     # Far from the corner the line is the side wall; near it the line turns away from
     # the followed side (left wall: m < 0, the corner turns right).
     assert abs(slopes[0]) < 0.05
-    assert slopes[1] < -0.3
+    # At 3 m the front wall pulls less than it did before the side filter dropped points
+    # > 0.5 m across the centreline (scan_filter step 4): about -0.2 (huber), -0.27 (lsq).
+    assert slopes[1] < -0.15
     assert slopes[2] < slopes[1]
     assert slopes[3] < -1.0
     near = _fit(corner(side, 1.0), side, method)

@@ -1,0 +1,329 @@
+"""Latency, data age and loop lateness: the runtime here, the simulated car in another process.
+
+One run = the real :class:`~firmware_host.runtime.Runtime` in this process (its own event
+loop, nothing else on it) with the shipped sim config, against
+``python -m firmware_host.bench.simside`` (``racecar simcar`` with timing hooks) over
+loopback UDP, a pty and a FIFO, holding the autonomy dead-man so the follower drives.
+After a warm-up the runtime's histograms are replaced by empty ones and the run goes on
+until ``min_scans`` scan-caused frames (and at least ``min_duration`` s), or
+``max_duration``.
+
+- ``latency``: ``runtime.stats.latency``: the scan's last packet received -> VESC frame
+  written, for every frame a scan caused (follower and safety);
+- ``data_age``: ``runtime.stats.data_age``: the scan's oldest point -> frame written;
+- ``lateness``: ``runtime.output_loop.lateness`` of the 50 Hz output loop, under the
+  full packet stream;
+- ``hil``: the simulated lidar's ``send`` of a scan's last packet -> the simulated VESC
+  reading the resulting frame. Method: a receiver here maps each datagram's arrival time
+  to its sensor timestamp; the runtime's ``frame_hook`` gives, per scan-caused frame, the
+  scan (its ``received`` is that last packet's arrival) and the write time; the sim side
+  records every datagram's send time by sensor timestamp and every command's read time.
+  The frame's HIL latency is the first VESC read at or after the write minus the send
+  time of the packet with that timestamp. Both processes read CLOCK_MONOTONIC.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import anyio
+import numpy as np
+
+from drivers.velodyne.udp import VelodyneReceiver
+from firmware_host.config import Config, default_sim_config, replace, to_toml
+from firmware_host.stats import Histogram
+
+_CAPACITY = 1 << 17  # every sample of a few minutes' run: no ring wrap-around
+
+
+@dataclass
+class LatencySpec:
+    """One latency run: the trigger mode, recording, the loop, and how long."""
+
+    name: str
+    trigger: str = "sector"
+    recording: bool = False
+    uvloop: bool = False
+    warmup: float = 2.0
+    min_scans: int = 1000
+    min_duration: float = 5.0
+    max_duration: float = 90.0
+
+
+@dataclass
+class LatencyResult:
+    """What one run measured (ms summaries; ``hil`` None when it could not be timed)."""
+
+    latency: dict[str, float | int | None]
+    data_age: dict[str, float | int | None]
+    lateness: dict[str, float | int | None]
+    hil: dict[str, float | int | None] | None
+    duration_s: float
+    packets_per_s: float
+    notes: list[str] = field(default_factory=list)
+    error: str | None = None
+
+
+class StampingReceiver(VelodyneReceiver):
+    """A ``VelodyneReceiver`` that remembers each recent datagram's sensor timestamp."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.stamps: dict[float, int] = {}
+
+    def _stamp(self, payload: bytes, arrival: float) -> None:
+        self.stamps[arrival] = int.from_bytes(payload[1200:1204], "little")
+
+    async def receive(self) -> tuple[bytes, float]:
+        """As ``VelodyneReceiver.receive``; also maps the arrival time to the timestamp."""
+        payload, arrival = await super().receive()
+        self._stamp(payload, arrival)
+        return payload, arrival
+
+    async def receive_batch(self, max_packets: int = 64) -> list[tuple[bytes, float]]:
+        """As ``VelodyneReceiver.receive_batch`` (what the runtime calls), stamping each."""
+        batch = await super().receive_batch(max_packets)
+        for payload, arrival in batch:
+            self._stamp(payload, arrival)
+        if len(self.stamps) > 8192:
+            # Oldest first (insertion order): a scan's last packet is far newer than these.
+            for key in list(self.stamps)[:4096]:
+                del self.stamps[key]
+        return batch
+
+
+def summary_ms(h: Histogram, *, mean: bool = False) -> dict[str, float | int | None]:
+    """``{p50, p99, max, n}`` (and ``mean``) in ms; None where there are no samples."""
+    s: dict[str, float | int | None] = dict(h.summary_ms())
+    v = h.values()
+    if mean:
+        s["mean"] = round(float(np.mean(v)) * 1e3, 4) if v.size else None
+    return {k: (None if isinstance(x, float) and not math.isfinite(x) else x) for k, x in s.items()}
+
+
+def array_summary_ms(
+    values: np.ndarray[Any, np.dtype[np.float64]],
+) -> dict[str, float | int | None]:
+    """``{p50, p99, max, n}`` in ms of seconds ``values``."""
+    if values.size == 0:
+        return {"p50": None, "p99": None, "max": None, "n": 0}
+    p50, p99 = np.percentile(values, [50, 99])
+    return {
+        "p50": round(float(p50) * 1e3, 4),
+        "p99": round(float(p99) * 1e3, 4),
+        "max": round(float(values.max()) * 1e3, 4),
+        "n": int(values.size),
+    }
+
+
+def bench_config(out: Path, port: int, spec: LatencySpec, base: Config | None = None) -> Config:
+    """The runtime's config for a bench run in ``out`` (the sim config, loopback devices)."""
+    from firmware_host.sim_cli import sim_config
+
+    cfg = sim_config(base or default_sim_config(), out, port, None, None, None)
+    return replace(
+        cfg,
+        lidar={"trigger": spec.trigger},
+        recording={"enabled": spec.recording, "directory": str(out / "recordings")},
+    )
+
+
+def simside_command(
+    out: Path, port: int, config_path: Path, duration: float, timing: Path | None
+) -> list[str]:
+    """The command line of the instrumented simulated car for a run in ``out``."""
+    cmd = [
+        sys.executable,
+        "-m",
+        "firmware_host.bench.simside" if timing is not None else "firmware_host",
+    ]
+    if timing is None:
+        cmd.append("simcar")
+    cmd += [
+        "--world",
+        "hallway_loop",
+        "--lidar-to",
+        f"127.0.0.1:{port}",
+        "--vesc-pty",
+        str(out / "vesc"),
+        "--joystick-fifo",
+        str(out / "joystick"),
+        "--script",
+        "0.5 hold RB",
+        "--duration",
+        f"{duration:g}",
+        "--config",
+        str(config_path),
+    ]
+    if timing is not None:
+        cmd += ["--timing", str(timing)]
+    return cmd
+
+
+def stop_process(proc: subprocess.Popen[bytes], timeout: float = 15.0) -> None:
+    """SIGTERM, wait, then SIGKILL the process group if it does not exit."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+
+
+@dataclass
+class _Collected:
+    frames: list[tuple[int, float]] = field(default_factory=list)  # (sensor ts, written)
+    latency: Histogram = field(default_factory=lambda: Histogram(_CAPACITY))
+    data_age: Histogram = field(default_factory=lambda: Histogram(_CAPACITY))
+    lateness: Histogram = field(default_factory=lambda: Histogram(_CAPACITY))
+    duration: float = 0.0
+    packets: int = 0
+    error: str | None = None
+
+
+async def _drive(
+    cfg: Config, spec: LatencySpec, car: subprocess.Popen[bytes], on_progress: Callable[[str], None]
+) -> _Collected:
+    from firmware_host.runtime import Runtime
+
+    got = _Collected()
+    rx = StampingReceiver(
+        cfg.lidar.host,
+        cfg.lidar.port,
+        sensor_ip=cfg.lidar.sensor_ip or None,
+        rcvbuf_bytes=cfg.lidar.rcvbuf_bytes,
+        log_interval=cfg.logging.summary_interval,
+    )
+    recorder: Any = None
+    if spec.recording:
+        from firmware_host.recording import Recorder
+
+        recorder = Recorder.from_config(cfg.recording)
+    runtime = Runtime(
+        cfg,
+        receiver=rx,
+        recorder=recorder,
+        on_exit=(recorder.close,) if recorder is not None else (),
+        startup_timeout=30.0,
+    )
+    collecting = False
+
+    def hook(scan: Any, written: float) -> None:
+        if collecting and scan is not None:
+            ts = rx.stamps.get(scan.received)
+            if ts is not None:
+                got.frames.append((ts, written))
+
+    runtime.frame_hook = hook
+    async with anyio.create_task_group() as tg:
+
+        async def drive() -> None:
+            await runtime.run()
+            tg.cancel_scope.cancel()
+
+        tg.start_soon(drive)
+        with anyio.move_on_after(40.0):
+            await runtime.ready.wait()
+        if not runtime.ready.is_set():
+            got.error = "the runtime did not start within 40 s (see the run's logs)"
+            runtime.request_stop("bench: no start")
+            return got
+        await anyio.sleep(spec.warmup)
+        # Fresh histograms: the warm-up (first rotation, dead-man, first fits) is left out.
+        runtime.stats.latency = got.latency
+        runtime.stats.data_age = got.data_age
+        runtime.output_loop.lateness = got.lateness
+        collecting = True
+        t0 = anyio.current_time()
+        p0 = rx.accepted
+        next_note = t0 + 10.0
+        while True:
+            await anyio.sleep(0.25)
+            now = anyio.current_time()
+            elapsed = now - t0
+            if car.poll() is not None:
+                got.error = f"the simulated car exited early (code {car.returncode})"
+                break
+            if now >= next_note:
+                next_note = now + 10.0
+                on_progress(f"  {spec.name}: {elapsed:.0f} s, {got.latency.count} scans")
+            enough = got.latency.count >= spec.min_scans and elapsed >= spec.min_duration
+            if enough or elapsed >= spec.max_duration:
+                break
+        collecting = False
+        got.duration = anyio.current_time() - t0
+        got.packets = rx.accepted - p0
+        runtime.request_stop("bench: done")
+    return got
+
+
+def hil_latency(
+    frames: list[tuple[int, float]], timing: Path
+) -> tuple[np.ndarray[Any, np.dtype[np.float64]], int]:
+    """HIL latencies (s) of ``frames`` from the sim side's timing file; and how many unmatched."""
+    data = np.load(timing)
+    send_ts, send_t, cmd_t = data["send_ts"], data["send_t"], np.sort(data["cmd_t"])
+    sent = dict(zip(send_ts.tolist(), send_t.tolist(), strict=True))
+    out: list[float] = []
+    unmatched = 0
+    for ts, written in frames:
+        s = sent.get(ts)
+        i = int(np.searchsorted(cmd_t, written, side="left"))
+        if s is None or i >= cmd_t.size:
+            unmatched += 1
+            continue
+        out.append(float(cmd_t[i]) - s)
+    return np.asarray(out, dtype=np.float64), unmatched
+
+
+def run_latency(
+    spec: LatencySpec, workdir: Path, on_progress: Callable[[str], None] = print
+) -> LatencyResult:
+    """One latency run in ``workdir/spec.name``; see the module docstring."""
+    from firmware_host.sim_cli import free_udp_port
+
+    out = workdir / spec.name
+    out.mkdir(parents=True, exist_ok=True)
+    port = free_udp_port()
+    cfg = bench_config(out, port, spec)
+    config_path = out / "config.toml"
+    config_path.write_text(to_toml(cfg))
+    timing = out / "timing.npz"
+    with (out / "simside.jsonl").open("w") as car_log:
+        car = subprocess.Popen(
+            simside_command(out, port, config_path, spec.max_duration + 60.0, timing),
+            stdout=car_log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
+        try:
+            backend_options = {"use_uvloop": True} if spec.uvloop else {}
+            got = anyio.run(_drive, cfg, spec, car, on_progress, backend_options=backend_options)
+        finally:
+            stop_process(car)
+    notes: list[str] = []
+    hil: dict[str, float | int | None] | None = None
+    if timing.exists() and got.frames:
+        values, unmatched = hil_latency(got.frames, timing)
+        hil = array_summary_ms(values)
+        if unmatched:
+            notes.append(f"{spec.name}: {unmatched} of {len(got.frames)} frames not matched")
+    return LatencyResult(
+        latency=summary_ms(got.latency),
+        data_age=summary_ms(got.data_age, mean=True),
+        lateness=summary_ms(got.lateness),
+        hil=hil,
+        duration_s=round(got.duration, 2),
+        packets_per_s=round(got.packets / got.duration, 1) if got.duration > 0 else 0.0,
+        notes=notes,
+        error=got.error,
+    )

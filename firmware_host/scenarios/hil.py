@@ -1,0 +1,209 @@
+"""HIL mode: the real runtime against the simulated car, over real transports, in real time.
+
+The simulated car of the scenario runs as its own process
+(``firmware_host.scenarios.hil_car``, as ``racecar sim`` runs ``racecar simcar``): it
+streams Velodyne datagrams to a free loopback UDP port, serves its VESC on a pty and
+plays ``"<run.enable_at> hold RB"`` into a joystick FIFO, all in a temporary directory,
+and ends itself at the goal or when the run's time is up. The
+:class:`~firmware_host.runtime.Runtime` runs here, with its ordinary drivers, and is
+stopped (it sends its zero) when the car's process ends. A separate process, because
+on a loaded 2-core machine one event loop carrying both the car's 754 packets/s and the
+runtime falls behind real time (the sensor stalls and safety stops the car for stale
+scans); that is a limit of the test rig, not something the runtime should be judged on.
+
+Sim time is the car's clock; ``car.json`` gives its zero on the (system-wide) monotonic
+clock, so the time the runtime's navigation gate opened is converted to sim time. The
+joystick script starts when the runtime opens the FIFO, so autonomy starts a little
+after ``enable_at``; the metrics count from the recorded time in both modes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import anyio
+
+from firmware_host.arbiter import NAVIGATION
+from firmware_host.config import Config, replace, to_toml
+from firmware_host.metrics import read_truth
+from firmware_host.scenarios.record import CommandLog, Progress, RunRecord
+from firmware_host.scenarios.schema import Scenario, ScenarioError
+from firmware_host.scenarios.setup import run_limit
+from firmware_host.sim_cli import free_udp_port
+
+MONITOR_PERIOD = 0.02
+
+
+def read_commands(path: Path) -> CommandLog:
+    """``commands.csv`` back into a :class:`CommandLog`."""
+    import csv
+
+    log = CommandLog()
+    if not path.exists():
+        return log
+    with path.open(newline="") as f:
+        for row in csv.DictReader(f):
+            log.t.append(float(row["t"]))
+            log.mode.append(row["mode"])
+            log.speed.append(float(row["speed"]))
+            log.steering.append(float(row["steering"]))
+    return log
+
+
+async def run_hil(
+    scenario: Scenario,
+    cfg: Config,
+    *,
+    seed: int,
+    out_dir: Path,
+    trial: int = 0,
+    progress: Progress | None = None,
+    startup_timeout: float = 20.0,
+) -> RunRecord:
+    """Run one trial of ``scenario`` in real time; truth goes to ``out_dir``."""
+    from firmware_host.runtime import Runtime
+
+    if not scenario.source or not Path(scenario.source).is_file():
+        raise ScenarioError(["HIL mode needs the scenario as a file"], scenario.source or "?")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for stale in ("car.json", "truth.csv", "commands.csv"):
+        (out_dir / stale).unlink(missing_ok=True)
+    limit = run_limit(scenario)
+    with tempfile.TemporaryDirectory(prefix="racecar-hil-") as tmp:
+        port = free_udp_port()
+        vesc_link = str(Path(tmp) / "vesc")
+        fifo = str(Path(tmp) / "joystick")
+        config_path = out_dir / "config.toml"
+        config_path.write_text(to_toml(cfg))
+        run_cfg = replace(
+            cfg,
+            lidar={"host": "127.0.0.1", "port": port, "sensor_ip": "127.0.0.1"},
+            vesc={"transport": "serial", "port": vesc_link},
+            joystick={"device": fifo},
+        )
+        # The car's FIFO must exist before the runtime's joystick driver looks for it.
+        os.mkfifo(fifo)
+        car = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "firmware_host.scenarios.hil_car",
+                "--scenario",
+                str(scenario.source),
+                "--config",
+                str(config_path),
+                "--seed",
+                str(seed),
+                "--out",
+                str(out_dir),
+                "--lidar-port",
+                str(port),
+                "--vesc",
+                vesc_link,
+                "--joystick",
+                fifo,
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=(out_dir / "simcar.stderr").open("w"),
+            start_new_session=True,
+        )
+        runtime = Runtime(run_cfg, startup_timeout=startup_timeout)
+        enable_mono = math.nan
+        code = 1
+        wall0 = time.perf_counter()
+        try:
+            async with anyio.create_task_group() as tg:
+
+                async def drive() -> None:
+                    nonlocal code
+                    code = await runtime.run()
+
+                tg.start_soon(drive)
+                t0: float | None = None
+                next_progress = 0.0
+                deadline = anyio.current_time() + limit + startup_timeout + 10.0
+                while car.poll() is None and anyio.current_time() < deadline:
+                    await anyio.sleep(MONITOR_PERIOD)
+                    now = anyio.current_time()
+                    if math.isnan(enable_mono) and runtime.stack.arbiter.gate(NAVIGATION):
+                        enable_mono = now
+                    if t0 is None:
+                        try:
+                            t0 = float(json.loads((out_dir / "car.json").read_text())["t0"])
+                        except (OSError, ValueError, KeyError):
+                            pass
+                    if progress is not None and t0 is not None and now - t0 >= next_progress:
+                        progress(scenario.name, trial, now - t0, time.perf_counter() - wall0)
+                        next_progress = now - t0 + 0.25
+                    if runtime.exit_code is not None:
+                        break
+                runtime.request_stop("scenario over")
+                with anyio.move_on_after(5.0):  # the runtime's clean stop: its zero goes out
+                    while runtime.exit_code is None:
+                        await anyio.sleep(0.01)
+                tg.cancel_scope.cancel()
+        finally:
+            if car.poll() is None:
+                car.send_signal(signal.SIGTERM)
+            try:
+                car.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                os.killpg(car.pid, signal.SIGKILL)
+                car.wait()
+    wall = time.perf_counter() - wall0
+    try:
+        info = json.loads((out_dir / "car.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise RuntimeError(
+            f"the simulated car wrote no car.json; see {out_dir / 'simcar.stderr'}"
+        ) from exc
+    t0f = float(info["t0"])
+    sim_time = float(info.get("sim_time") or 0.0)
+    if not sim_time and (out_dir / "truth.csv").exists():
+        tr = read_truth(out_dir / "truth.csv")
+        sim_time = float(tr.t[-1]) if len(tr) else 0.0
+    record = RunRecord(
+        scenario=scenario.name,
+        trial=trial,
+        seed=seed,
+        mode="hil",
+        out_dir=out_dir,
+        commands=read_commands(out_dir / "commands.csv"),
+        enable_time=(enable_mono - t0f) if math.isfinite(enable_mono) else scenario.run.enable_at,
+        sim_time=sim_time,
+        wall_time=wall,
+        goal_time=info.get("goal_time"),
+        exit_code=code,
+    )
+    if not math.isfinite(enable_mono):
+        record.notes.append("the navigation gate never opened (did the runtime start?)")
+    if progress is not None:
+        progress(scenario.name, trial, sim_time, wall)
+    return record
+
+
+def run_hil_sync(
+    scenario: Scenario,
+    cfg: Config,
+    *,
+    seed: int,
+    out_dir: Path,
+    trial: int = 0,
+    progress: Progress | None = None,
+) -> RunRecord:
+    """:func:`run_hil` on a fresh event loop."""
+
+    async def main() -> RunRecord:
+        return await run_hil(
+            scenario, cfg, seed=seed, out_dir=out_dir, trial=trial, progress=progress
+        )
+
+    return anyio.run(main)

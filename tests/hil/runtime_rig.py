@@ -1,0 +1,237 @@
+"""A test rig for the runtime: the simulated devices on real transports, and a fake systemd.
+
+- the VESC: :class:`SimVesc` on a pty (``SimVescPty``, linked where the config says), with
+  every command it applies recorded with the process-clock time it was read;
+- the joystick: a ``ScriptedJoystick`` writing ``js_event`` bytes into a FIFO;
+- the LIDAR: a VLP-16 model standing still in a world, its packets sent over UDP in real
+  time by ``SimLidarSender`` (the sender can be silenced and resumed);
+- systemd: :class:`NotifySocket`, a bound ``AF_UNIX``/``SOCK_DGRAM`` socket (a path or an
+  abstract ``@name``) that records every datagram with its arrival time.
+
+The car does not move (no physics task): the tests need scans and commands, not motion,
+and leaving the vehicle out keeps the CPU free for the runtime under test.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+from collections.abc import AsyncIterator, Callable
+from contextlib import asynccontextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import anyio
+from anyio.abc import TaskGroup
+
+from drivers.sim.joystick import ScriptedJoystick
+from drivers.sim.lidar import SimLidarSender
+from drivers.sim.lidar_model import LidarFlaws, MountPose, VLP16Model
+from drivers.sim.vesc import SimVesc, SimVescPty
+from drivers.sim.world import load_world
+from firmware_host.config import Config, default_sim_config, replace
+from firmware_host.control_stack import conversion
+from firmware_host.sim_cli import free_udp_port, sim_config
+
+
+async def wait_for(pred: Callable[[], object], limit: float = 10.0, what: str = "") -> None:
+    """Poll a condition (fails after ``limit`` s): the state under test has no event."""
+    try:
+        with anyio.fail_after(limit):
+            while not pred():  # noqa: ASYNC110 - polled state, no event to wait on
+                await anyio.sleep(0.005)
+    except TimeoutError:
+        raise AssertionError(f"timed out after {limit} s waiting for {what or pred}") from None
+
+
+@dataclass(frozen=True)
+class Applied:
+    """One command the simulated VESC applied (SET_RPM, SET_CURRENT_BRAKE, ...)."""
+
+    t: float
+    mode: str
+    erpm: float
+    brake_current: float
+    servo: float
+
+    @property
+    def is_zero(self) -> bool:
+        """A stop: SET_RPM 0 or a brake current (the two ``vesc.stop_mode`` choices)."""
+        return (self.mode == "rpm" and self.erpm == 0.0) or self.mode == "brake"
+
+
+def rig_config(tmp_path: Path, port: int, **sections: dict[str, Any]) -> Config:
+    """The shipped sim config on loopback ``port``, the pty and FIFO in ``tmp_path``."""
+    cfg = sim_config(default_sim_config(), tmp_path, port, None, None, None)
+    base: dict[str, dict[str, Any]] = {
+        # Short hold and summary interval: the tests need DRIVE and health lines quickly.
+        "safety": {"hold_time": 0.1},
+        "logging": {"summary_interval": 0.2},
+    }
+    for name, values in sections.items():
+        base.setdefault(name, {}).update(values)
+    return replace(cfg, **base)
+
+
+class Rig:
+    """The simulated VESC, joystick and LIDAR for one runtime under test."""
+
+    def __init__(
+        self,
+        tmp_path: Path,
+        *,
+        script: str = "0.3 hold RB",
+        world: str = "long_corridor",
+        with_lidar: bool = True,
+        **sections: dict[str, Any],
+    ) -> None:
+        self.tmp_path = tmp_path
+        self.port = free_udp_port()
+        self.cfg = rig_config(tmp_path, self.port, **sections)
+        self.applied: list[Applied] = []
+        self.vesc = SimVesc(
+            controller_id=self.cfg.vesc.controller_id,
+            conversion=conversion(self.cfg),
+            on_command=self._on_command,
+        )
+        self.pty = SimVescPty(self.vesc, link=self.cfg.vesc.port)
+        self.pad = ScriptedJoystick(self.cfg.joystick.device, script)
+        self.with_lidar = with_lidar
+        w = load_world(world)
+        lid = self.cfg.lidar
+        self.model = VLP16Model(
+            w,
+            pose=lambda _t: (w.start.x, w.start.y, w.start.yaw),
+            mount=MountPose(x=lid.mount_x, y=lid.mount_y, z=lid.mount_z, yaw_deg=lid.mount_yaw_deg),
+            flaws=LidarFlaws(),
+            seed=1,
+        )
+        self.sender: SimLidarSender | None = None
+        self._lidar_scope: anyio.CancelScope | None = None
+        self._tg: TaskGroup | None = None
+
+    def _on_command(self, core: SimVesc, now: float) -> None:
+        self.applied.append(
+            Applied(now, core.mode, core.commanded_erpm, core.brake_current, core.servo)
+        )
+
+    # ------------------------------------------------------------------ queries
+
+    def driving(self) -> bool:
+        """The latest command drives the motor forward."""
+        return bool(self.applied) and self.applied[-1].mode == "rpm" and self.applied[-1].erpm > 0
+
+    def applied_since(self, t: float) -> list[Applied]:
+        """Commands the VESC applied at or after ``t``."""
+        return [a for a in self.applied if a.t >= t]
+
+    # ------------------------------------------------------------------ the LIDAR
+
+    def start_lidar(self) -> None:
+        """Start (or resume) streaming packets; a resumed sender skips the silent gap."""
+        assert self._tg is not None and self._lidar_scope is None
+        scope = self._lidar_scope = anyio.CancelScope()
+        # The model's clock continues: packets the silence covered are skipped as lost.
+        now = anyio.current_time()
+        t0 = self._t0
+        self.sender = SimLidarSender(
+            self.model, "127.0.0.1", self.port, clock=lambda: anyio.current_time() - t0
+        )
+        sender = self.sender
+        if self.model.nominal_send_time(self.model.next_index) < now - t0 - 0.05:
+            self.model.skip_until(now - t0)
+
+        async def run() -> None:
+            with scope:
+                await sender.run()
+
+        self._tg.start_soon(run)
+
+    def stop_lidar(self) -> float:
+        """Silence the LIDAR; returns the time after which no packet is sent."""
+        assert self._lidar_scope is not None
+        self._lidar_scope.cancel()
+        self._lidar_scope = None
+        return anyio.current_time()
+
+    # ------------------------------------------------------------------ lifetime
+
+    @asynccontextmanager
+    async def running(self) -> AsyncIterator[Rig]:
+        """Serve the devices until the block ends."""
+        self._t0 = anyio.current_time()
+        self.pty.open()
+        async with anyio.create_task_group() as tg:
+            self._tg = tg
+            tg.start_soon(self.pty.run)
+            await tg.start(self.pad.run)
+            if self.with_lidar:
+                self.start_lidar()
+            try:
+                yield self
+            finally:
+                tg.cancel_scope.cancel()
+        self.pty.unplug()
+
+
+# --------------------------------------------------------------------------- systemd
+
+
+@dataclass
+class NotifySocket:
+    """A fake systemd notify socket: ``address`` is a path or ``@name`` (abstract)."""
+
+    address: str
+    messages: list[tuple[float, str]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+        target = "\0" + self.address[1:] if self.address.startswith("@") else self.address
+        self.sock.bind(target)
+        self.sock.setblocking(False)
+
+    @classmethod
+    def abstract(cls) -> NotifySocket:
+        """A socket in the abstract namespace, unique to this process and test."""
+        return cls(f"@racecar-test-{os.getpid()}-{os.urandom(4).hex()}")
+
+    def close(self) -> None:
+        """Close (and unlink a path socket)."""
+        self.sock.close()
+        if not self.address.startswith("@"):
+            Path(self.address).unlink(missing_ok=True)
+
+    async def run(self) -> None:
+        """Record datagrams until cancelled."""
+        while True:
+            await anyio.wait_readable(self.sock)
+            while True:
+                try:
+                    data = self.sock.recv(4096)
+                except BlockingIOError:
+                    break
+                self.messages.append((anyio.current_time(), data.decode()))
+
+    def mark(self, text: str) -> None:
+        """Put a marker into the stream, in order with what the runtime sends."""
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
+            target = "\0" + self.address[1:] if self.address.startswith("@") else self.address
+            s.sendto(text.encode(), target)
+
+    def texts(self) -> list[str]:
+        """The messages, in arrival order."""
+        return [m for _, m in self.messages]
+
+    def times(self, text: str) -> list[float]:
+        """Arrival times of every message equal to ``text``."""
+        return [t for t, m in self.messages if m == text]
+
+
+def percentile_ms(values: list[float], q: float) -> float:
+    """A percentile in ms (for the figures the tests print), nan when empty."""
+    if not values:
+        return math.nan
+    v = sorted(values)
+    return 1e3 * v[min(len(v) - 1, round(q / 100 * (len(v) - 1)))]

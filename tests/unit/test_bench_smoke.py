@@ -1,0 +1,152 @@
+"""``racecar bench``: the smoke run (every key, numbers or explained nulls) and its parts.
+
+No timing threshold is asserted anywhere: the figures are the benchmark's output.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from firmware_host.bench import report
+from firmware_host.bench.latency import hil_latency
+
+HIST_KEYS = ("p50", "p99", "max", "n")
+
+
+def _numbers_or_null(value: Any) -> bool:
+    if value is None:
+        return True
+    if isinstance(value, bool):
+        return False
+    if isinstance(value, (int, float)):
+        return math.isfinite(value)
+    if isinstance(value, dict):
+        return all(_numbers_or_null(v) for v in value.values())
+    return False
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_bench_quick_writes_every_key(tmp_path: Path) -> None:
+    out = tmp_path / "bench.json"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "firmware_host",
+            "bench",
+            "--quick",
+            "--json",
+            str(out),
+            "--workdir",
+            str(tmp_path / "work"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert out.exists(), proc.stdout + proc.stderr
+    doc = json.loads(out.read_text())
+    for key in report.REQUIRED_KEYS:
+        assert key in doc, key
+    for key in report.REQUIRED_KEYS + report.EXTRA_KEYS:
+        if key == "machine":
+            continue
+        assert _numbers_or_null(doc[key]), (key, doc[key])
+    assert report.unexplained_nulls(doc) == []
+    for key in ("latency_scan_to_vesc_ms", "latency_hil_ms"):
+        if doc[key] is not None:
+            assert set(HIST_KEYS) <= set(doc[key]), key
+    assert set(doc["data_age_ms"]) == {"sector", "full_rotation"}
+    assert {"p50", "p99", "max"} <= set(doc["loop_lateness_ms"])
+    assert set(doc["cpu_percent_one_core"]) == {"single", "dual"}
+    m = doc["machine"]
+    assert m["cpu_model"] and isinstance(m["cores"], int) and m["python"]
+    assert doc["quick"] is True
+    # The table goes to stdout with every goal's verdict.
+    for goal in report.GOALS:
+        assert goal.text in proc.stdout
+
+
+def test_unexplained_nulls_are_found() -> None:
+    doc: dict[str, Any] = {k: 1.0 for k in report.REQUIRED_KEYS}
+    doc["latency_hil_ms"] = {"p50": None, "p99": None, "max": None, "n": 0}
+    doc["null_reasons"] = {}
+    assert report.unexplained_nulls(doc) == [
+        "latency_hil_ms.p50",
+        "latency_hil_ms.p99",
+        "latency_hil_ms.max",
+    ]
+    doc["null_reasons"] = {"latency_hil_ms": "no frames"}
+    assert report.unexplained_nulls(doc) == []
+
+
+def test_goals_compare_the_right_way() -> None:
+    figs: dict[str, Any] = {
+        "latency_scan_to_vesc_ms": {"p50": 0.4, "p99": 2.5},
+        "decode_ratio_vs_velodyne_decoder": 6.0,
+        "rss_mb": None,
+    }
+    verdicts = {g.path: g.check(figs)[1] for g in report.GOALS}
+    assert verdicts["latency_scan_to_vesc_ms.p50"] is True
+    assert verdicts["latency_scan_to_vesc_ms.p99"] is False
+    assert verdicts["decode_ratio_vs_velodyne_decoder"] is True
+    assert verdicts["rss_mb"] is None
+
+
+def test_hil_latency_pairs_send_and_first_read_after_the_write(tmp_path: Path) -> None:
+    timing = tmp_path / "t.npz"
+    np.savez(
+        timing,
+        send_ts=np.array([100, 200, 300], dtype=np.int64),
+        send_t=np.array([1.000, 1.010, 1.020]),
+        cmd_t=np.array([1.0125, 1.0035, 1.0300]),  # unsorted on purpose
+    )
+    # Frame for packet 100 written at 1.003 (read at 1.0035); packet 300 written at
+    # 1.025 (read at 1.030); packet 999 was never sent; a write after the last read.
+    frames = [(100, 1.003), (300, 1.025), (999, 1.0), (200, 1.05)]
+    values, unmatched = hil_latency(frames, timing)
+    assert unmatched == 2
+    assert np.allclose(values, [0.0035, 0.010])
+
+
+def test_sim_lidar_dual_return_packets_decode_as_dual() -> None:
+    from drivers.sim.lidar import SimLidarSender
+    from drivers.sim.lidar_model import VLP16Model
+    from drivers.sim.world import load_world
+    from drivers.velodyne.codec import decode_packet
+
+    world = load_world("open_room")
+    start = world.start
+    model = VLP16Model(world, pose=lambda _t: (start.x, start.y, start.yaw), seed=3)
+    sender = SimLidarSender(model, return_mode="dual")
+    pkts = model.packets_until(0.01)
+    out = sender.split(pkts)
+    assert len(out) == 2 * len(pkts)
+    first, second = out[0], out[1]
+    assert second.timestamp_us - first.timestamp_us == round(0.5 * model.period * 1e6)
+    assert second.t_send > first.t_send
+    a = decode_packet(sender.encode(first))
+    b = decode_packet(sender.encode(second))
+    assert a.return_mode == "dual" and b.return_mode == "dual"
+    src = pkts[0]
+    # Each pair repeats one block of the single-return packet (both returns equal).
+    d_a = a.distance.reshape(12, 32)
+    want = np.where(src.distance_m[:6] > 0, src.distance_m[:6], np.nan)
+    assert np.allclose(d_a[0::2], want, atol=0.003, equal_nan=True)
+    assert np.allclose(d_a[1::2], want, atol=0.003, equal_nan=True)
+    d_b = b.distance.reshape(12, 32)
+    want_b = np.where(src.distance_m[6:] > 0, src.distance_m[6:], np.nan)
+    assert np.allclose(d_b[0::2], want_b, atol=0.003, equal_nan=True)
+    single = SimLidarSender(model)
+    assert single.split(pkts) == pkts
+    with pytest.raises(ValueError):
+        SimLidarSender(model, return_mode="both")
