@@ -241,7 +241,9 @@ class Runtime:
         self.output_loop = FixedRateLoop("output", cfg.arbiter.rate_hz)
         self._follower_slot = LatestSlot(FOLLOWER_SECTOR)
         self._safety_slot = LatestSlot(SAFETY_SECTOR)
-        self._send_lock = anyio.Lock()
+        # fast_acquire: an uncontended acquire does not yield to the event loop, so a
+        # command is not held back behind whatever else is ready (the next LIDAR batch).
+        self._send_lock = anyio.Lock(fast_acquire=True)
         self._last_scan_time: float | None = None
         self._stop_reason: str | None = None
         self.exit_code: int | None = None
@@ -275,6 +277,18 @@ class Runtime:
             op = self._next_op()
             out, command = self.stack.output(now)
             written = await self.vesc.send(command)
+        if self.recorder is not None:
+            # Also when the frame was dropped: the arbiter's limits stage moved on anyway.
+            # (A write cancelled at shutdown loses this output; no later one exists.)
+            body = {
+                "op": op,
+                "cause": cause,
+                "seq": scan.seq if scan is not None else None,
+                "sent": written is not None,
+            }
+            self._defer(
+                self.recorder.output, now, out.drive.speed, out.drive.steering, out.active, body
+            )
         if written is None:
             self.stats.commands_dropped += 1
         else:
@@ -284,21 +298,6 @@ class Runtime:
             if scan is not None:
                 self.stats.latency.add(written - scan.received)
                 self.stats.data_age.add(written - scan.oldest)
-        if self.recorder is not None:
-            # Also when the frame was dropped: the arbiter's limits stage moved on anyway.
-            self._defer(
-                self.recorder.output,
-                now,
-                out.drive.speed,
-                out.drive.steering,
-                out.active,
-                {
-                    "op": op,
-                    "cause": cause,
-                    "seq": scan.seq if scan is not None else None,
-                    "sent": written is not None,
-                },
-            )
 
     def _next_op(self) -> int:
         self._ops += 1
@@ -390,13 +389,14 @@ class Runtime:
             self.stats.follower_scans.tick()
             op = self._next_op()
             drive = self.stack.on_side_scan(scan, now)
-            if drive is not None:
-                await self.send_output(now, scan, cause="side")
-            if self.recorder is not None:
-                # After the frame went out: recording never delays a command.
-                rec = self.recorder
+            rec = self.recorder
+            if rec is not None:
+                # Queued, not recorded: the recorder task writes it after the frame went out.
                 step = {"sector": scan.sector, "seq": scan.seq, "stamp": scan.stamp}
                 self._defer(rec.step, now, op, "side", step)
+            if drive is not None:
+                await self.send_output(now, scan, cause="side")
+            if rec is not None:
                 line, pts = self.stack.follower.line, self.stack.follower.points
                 kept = (pts.x, pts.y) if pts is not None else ((), ())
                 if drive is not None and line is not None:
@@ -417,15 +417,6 @@ class Runtime:
             before = self.stack.safety.state
             op = self._next_op()
             status = self.stack.on_cone_scan(scan, now, measured, fresh)
-            if status.state is not before:
-                log.info(
-                    "safety.state",
-                    state=status.state.value,
-                    reason=status.reason.value,
-                    closest=status.closest_range,
-                    speed=round(status.speed, 3),
-                )
-            await self.send_output(now, scan, cause="cone")
             if self.recorder is not None:
                 # The speed safety used is an input replay cannot rebuild from the packets.
                 self._defer(
@@ -441,6 +432,16 @@ class Runtime:
                         "speed_fresh": fresh,
                     },
                 )
+            if status.state is not before:
+                log.info(
+                    "safety.state",
+                    state=status.state.value,
+                    reason=status.reason.value,
+                    closest=status.closest_range,
+                    speed=round(status.speed, 3),
+                )
+            await self.send_output(now, scan, cause="cone")
+            if self.recorder is not None:
                 self._defer(
                     functools.partial(
                         self.recorder.safety,
@@ -472,12 +473,13 @@ class Runtime:
         self._route(self.assembler.poll(now))
         before = self.stack.safety.state
         status = self.stack.on_tick(now)
+        if self.recorder is not None:
+            self._defer(self.recorder.step, now, op, "tick", {"packets": packets})
         if status.state is not before:
             self.stats.lidar_stale += 1
             log.warning("safety.state", state=status.state.value, reason=status.reason.value)
         await self.send_output(now, cause="tick")
         if self.recorder is not None:
-            self._defer(self.recorder.step, now, op, "tick", {"packets": packets})
             self._record_telemetry(now)
 
     def _record_telemetry(self, now: float) -> None:
@@ -528,7 +530,10 @@ class Runtime:
                     now = anyio.current_time()
                     # A gate that just opened makes navigation live at once: safety's STOP
                     # zero must outrank it before this output, not at the next scan or tick.
+                    op = self._next_op()
                     self.stack.on_tick(now)
+                    if self.recorder is not None:
+                        self._defer(self.recorder.step, now, op, "check", None)
                     await self.send_output(now, cause="joystick")
 
         async with anyio.create_task_group() as tg:
@@ -585,7 +590,7 @@ class Runtime:
     def summary(self, now: float) -> dict[str, Any]:
         """The per-second health figures."""
         s = self.stats
-        lat = s.latency.summary_ms()
+        lat = s.latency.window_ms()  # this interval's commands, not the whole run
         asm = self.assembler
         rx = self.receiver
         return {
@@ -595,7 +600,7 @@ class Runtime:
             "frames_hz": round(s.frames.take(now), 1),
             "latency_p50_ms": lat["p50"],
             "latency_p99_ms": lat["p99"],
-            "data_age_p50_ms": s.data_age.summary_ms()["p50"],
+            "data_age_p50_ms": s.data_age.window_ms()["p50"],
             "drops": {
                 "scan_slots": self._follower_slot.dropped + self._safety_slot.dropped,
                 "udp_size": rx.dropped_size,

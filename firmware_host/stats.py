@@ -22,6 +22,7 @@ class Histogram:
     max: float = 0.0
     _buf: npt.NDArray[np.float64] = field(default_factory=lambda: np.empty(0))
     _pos: int = 0
+    _window_start: int = 0
 
     def __post_init__(self) -> None:
         self._buf = np.full(self.capacity, np.nan)
@@ -44,6 +45,26 @@ class Histogram:
         """The q-th percentile of the retained samples, or nan when empty."""
         v = self.values()
         return float(np.percentile(v, q)) if v.size else math.nan
+
+    def window_ms(self) -> dict[str, float | int]:
+        """``{p50, p99, max, n}`` in ms over the samples since the previous call.
+
+        The health summary uses this, so its figures describe the last second rather
+        than the whole run.
+        """
+        n = min(self.count - self._window_start, self.capacity)
+        self._window_start = self.count
+        if n <= 0:
+            return {"p50": math.nan, "p99": math.nan, "max": math.nan, "n": 0}
+        idx = (self._pos - 1 - np.arange(n)) % self.capacity
+        v = self._buf[idx]
+        p50, p99 = np.percentile(v, [50, 99])
+        return {
+            "p50": round(float(p50) * 1e3, 4),
+            "p99": round(float(p99) * 1e3, 4),
+            "max": round(float(v.max()) * 1e3, 4),
+            "n": int(n),
+        }
 
     def summary_ms(self) -> dict[str, float | int]:
         """``{p50, p99, max, n}`` in milliseconds (``n`` counts the whole run)."""

@@ -172,7 +172,7 @@ async def test_watchdog_stops_while_the_event_loop_is_blocked(
         if state["block"] and not state["blocked"]:
             state["blocked"] = True
             sd.mark("X-BLOCK")
-            time.sleep(2.0)  # blocks the whole event loop, as a wedged C call would
+            time.sleep(2.0)  # noqa: ASYNC251 - blocks the whole event loop on purpose
             sd.mark("X-UNBLOCK")
         elif state["blocked"] and state["ticks_after"] < 3:
             state["ticks_after"] += 1
@@ -381,7 +381,8 @@ async def test_silent_lidar_stops_then_drives_again_after_the_hold_time(tmp_path
         safety={"stale_age": 0.25, "hold_time": hold},
         arbiter={"navigation_timeout": 1.0},
     )
-    last_scan = [0.0]
+    last_scan = [0.0, 0.0]  # received, stamp of the newest cone scan
+    ticks: list[float] = []
     # Every safety verdict with its time, from scans and from the output loop's watchdog.
     verdicts: list[tuple[float, SafetyState, str]] = []
     async with started(rig) as s:
@@ -395,13 +396,15 @@ async def test_silent_lidar_stops_then_drives_again_after_the_hold_time(tmp_path
 
         def on_cone(scan: LaserScan, now: float, *a: Any) -> Any:
             # Safety's watchdog runs on its own input, the front-cone scans.
-            last_scan[0] = max(last_scan[0], scan.received)
+            if scan.received > last_scan[0]:
+                last_scan[:] = [scan.received, scan.stamp]
             return note(now, cone(scan, now, *a))
 
         def on_tick(now: float) -> Any:
+            ticks.append(now)
             return note(now, tick(now))
 
-        rt.stack.on_cone_scan = on_cone  # type: ignore[method-assign]
+        rt.stack.on_cone_scan = on_cone  # type: ignore[method-assign, assignment]
         rt.stack.on_tick = on_tick  # type: ignore[method-assign]
         await wait_for(rig.driving, what="driving")
         t_silent = rig.stop_lidar()
@@ -411,7 +414,7 @@ async def test_silent_lidar_stops_then_drives_again_after_the_hold_time(tmp_path
 
         await wait_for(stopped, what="safety STOP")
         stop_at, _, reason = next(x for x in verdicts if x[0] > t_silent)
-        silence_start = last_scan[0]  # the last cone scan before the silence
+        silence_start, last_stamp = last_scan  # the last cone scan before the silence
         await wait_for(lambda: rig.applied[-1].is_zero, limit=1.0, what="the zero at the VESC")
         t_zero = rig.applied[-1].t
         await anyio.sleep(0.3)
@@ -420,11 +423,13 @@ async def test_silent_lidar_stops_then_drives_again_after_the_hold_time(tmp_path
         await wait_for(rig.driving, what="driving again")
         t_drive = next(a.t for a in rig.applied_since(t_resume) if a.erpm > 0)
 
-    period = 1.0 / rig.cfg.arbiter.rate_hz
     assert 0.0 < silence_start <= t_silent
     assert reason == "stale_scan"
-    # The bound the issue states: STOP within lidar.timeout (+ one output tick).
-    assert stop_at - silence_start <= timeout + period
+    # lidar.timeout is the bound: the first output tick past it stops the car, none before.
+    deadline = last_stamp + timeout
+    assert stop_at == min(t for t in ticks if t > deadline)
+    # The issue's bound, on the wire: the zero within lidar.timeout + 50 ms of the last scan.
+    assert t_zero - silence_start <= timeout + 0.05
     assert t_zero >= stop_at
     # Fresh scans plus the hold time before it drives again.
     assert t_drive - t_resume >= hold

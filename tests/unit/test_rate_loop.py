@@ -60,3 +60,18 @@ def test_overrun_skips_missed_ticks() -> None:
 def test_bad_rate() -> None:
     with pytest.raises(ValueError, match="rate"):
         FixedRateLoop("x", 0.0)
+
+
+def test_histogram_window_covers_only_new_samples() -> None:
+    from firmware_host.stats import Histogram
+
+    h = Histogram(capacity=16)
+    for v in (0.001, 0.002, 0.003):
+        h.add(v)
+    assert h.window_ms() == {"p50": 2.0, "p99": pytest.approx(2.98), "max": 3.0, "n": 3}
+    assert h.window_ms()["n"] == 0
+    for _ in range(40):  # more than the ring holds: the window is the newest 16
+        h.add(0.010)
+    w = h.window_ms()
+    assert w["n"] == 16 and w["p50"] == 10.0 and w["max"] == 10.0
+    assert h.summary_ms()["n"] == 43 and h.summary_ms()["max"] == 10.0
