@@ -243,10 +243,10 @@ STEP_SCHEMA = _object_schema(
         "op": {"type": "integer", "description": "order of the control-stack steps"},
         "kind": {
             "type": "string",
-            "enum": ["side", "cone", "tick", "submit", "gate", "estop", "batch"],
+            "enum": ["side", "cone", "tick", "check", "submit", "gate", "estop", "batch"],
             "description": (
-                "follower scan, safety scan, output tick, an arbiter input, or packets"
-                " fed to the assembler in one call"
+                "follower scan, safety scan, output tick, safety check, an arbiter input,"
+                " or packets fed to the assembler in one call"
             ),
         },
     },

@@ -333,6 +333,8 @@ def replay_steps(
                 pass
             store(s.poll(t))
             s.tick(t)
+        elif kind == "check":  # safety's stale check without the assembler's poll
+            s.tick(t)
         elif kind == "output":
             s.output(t, d.get("cause"), _opt_int(d.get("seq")), int(d["op"]))
         elif kind == "submit":
