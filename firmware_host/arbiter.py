@@ -71,6 +71,7 @@ class _Input:
     drive: Drive | None = None
     stamp: float = -math.inf
     submits: int = 0
+    withdrawn: bool = False
 
     def live(self, now: float) -> bool:
         return self.enabled and self.drive is not None and now - self.stamp <= self.timeout
@@ -207,6 +208,20 @@ class Arbiter:
         inp.drive = drive
         inp.stamp = now
         inp.submits += 1
+        inp.withdrawn = False
+
+    def withdraw(self, name: str) -> bool:
+        """Drop input ``name``'s command now instead of letting it time out; True if it had one.
+
+        Safety withdraws its zero the moment it returns to DRIVE, so driving resumes
+        after its hold time and not a further timeout later.
+        """
+        inp = self._inputs[name]
+        if inp.drive is None:
+            return False
+        inp.drive = None
+        inp.withdrawn = True
+        return True
 
     def set_gate(self, name: str, enabled: bool, now: float, reason: str) -> None:
         """Open or close the gate of input ``name``. Closing drops its last command."""
@@ -258,6 +273,8 @@ class Arbiter:
             prev = self._inputs[previous]
             if not prev.enabled:
                 return "gated"
+            if prev.withdrawn:
+                return "withdrawn"
             if prev.drive is None or now - prev.stamp > prev.timeout:
                 return "expired"
             if active is not None:

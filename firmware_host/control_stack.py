@@ -153,11 +153,14 @@ class ControlStack:
         return status
 
     def _apply_safety(self, now: float) -> None:
-        # While in STOP, safety outranks navigation with a zero whenever navigation drives.
+        # While in STOP, safety outranks navigation with a zero whenever navigation drives;
+        # back in DRIVE it withdraws that zero at once rather than letting it time out.
         if self.safety.state.value == "stop":
             nav = self.arbiter.live_command(NAVIGATION, now)
             if nav is not None and nav.speed != 0.0:
                 self.arbiter.submit(SAFETY, ZERO_DRIVE, now)
+        else:
+            self.arbiter.withdraw(SAFETY)
 
     def output(self, now: float) -> tuple[ArbiterOutput, VescCommand]:
         """The arbiter's limited output at ``now`` and its VESC command."""

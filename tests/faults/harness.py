@@ -21,7 +21,9 @@ process clock (``anyio.current_time()``), shared by the runtime and the rig.
 from __future__ import annotations
 
 import functools
+import json
 import math
+import os
 import socket
 import struct
 from collections.abc import AsyncIterator, Callable, Iterator, Mapping, Sequence
@@ -382,3 +384,15 @@ def numpy_errors_ignored() -> Iterator[None]:
     """Silence numpy's warnings for all-invalid scans (the behaviour is what is tested)."""
     with np.errstate(all="ignore"):
         yield
+
+
+def record_figure(test: str, name: str, value: float) -> None:
+    """Append an observed figure to ``$FAULT_FIGURES`` (a JSON-lines file), if it is set.
+
+    Figures are reported, never asserted beyond the issue's bounds: docs/reliability.md
+    quotes them from a run with ``FAULT_FIGURES=figures.jsonl pytest tests/faults``.
+    """
+    path = os.environ.get("FAULT_FIGURES")
+    if path:
+        with open(path, "a") as f:
+            f.write(json.dumps({"test": test, "name": name, "value": round(value, 4)}) + "\n")

@@ -17,6 +17,7 @@ from tests.faults.harness import (
     LidarPlayer,
     corridor_packets,
     events,
+    record_figure,
     rig,
     rig_config,
     wait_for,
@@ -48,15 +49,18 @@ async def _silence(
             assert zero is not None
             deadline = quiet + lidar_timeout + SLACK
             assert zero.t <= deadline, (zero.t - quiet, lidar_timeout)
+            name = f"silence-{silence}-timeout-{lidar_timeout}"
+            record_figure(name, "zero_after_last_packet_s", zero.t - quiet)
             await wait_for(lambda: anyio.current_time() > deadline + 0.05)
             # From the bound on, the command in force is zero.
             in_force = r.log.at(deadline)
-            assert in_force is not None and in_force.speed == 0.0
+            assert in_force is not None and in_force.speed == 0.0, (in_force, zero, deadline)
             hold = r.cfg.safety.hold_time
             if silence is None:
                 # Silent for good: the zero keeps being sent, nothing moves, safety says stale.
                 await anyio.sleep(1.0)
-                assert all(c.speed == 0.0 for c in r.log.since(deadline))
+                moved = [c for c in r.log.since(deadline) if c.speed != 0.0]
+                assert moved == [], (moved, deadline)
                 assert r.log.since(anyio.current_time() - 0.5), "the zero is re-sent, not silence"
                 assert r.runtime.stack.safety.status.reason.value == "stale_scan"
             else:
@@ -67,8 +71,10 @@ async def _silence(
                 moving = r.log.first_moving_after(back)
                 assert moving is not None
                 # Nothing moved from the bound until the data returned plus the hold time.
-                assert all(c.speed == 0.0 for c in r.log.since(deadline) if c.t < moving.t)
+                early = [c for c in r.log.since(deadline) if c.t < moving.t and c.speed != 0.0]
+                assert early == [], (early, deadline, back)
                 assert moving.t >= back + hold, (moving.t - back, hold)
+                record_figure(name, "resume_after_data_return_s", moving.t - back)
             assert r.runtime.stats.lidar_stale >= 1
     stale = [e for e in events(logs, "safety.state") if e.get("reason") == "stale_scan"]
     assert stale and stale[0]["state"] == "stop"
@@ -130,6 +136,8 @@ async def test_lidar_half_garbage(tmp_path: Path) -> None:
             assert rx.dropped_size == kinds[1] + kinds[3]
             assert asm.invalid_packets == kinds[0] + kinds[2]
             assert asm.packets == r.lidar.good_sent
+            record_figure("garbage", "dropped_size", rx.dropped_size)
+            record_figure("garbage", "invalid_packets", asm.invalid_packets)
             # Control went on with the good packets: wall estimates kept coming, safety
             # never stopped for anything the garbage could fake (a stale-scan stop would
             # be a stalled loop on a loaded machine, and is the safe reaction to it).
@@ -166,6 +174,7 @@ async def test_lidar_foreign_source_dropped(tmp_path: Path) -> None:
             rx = r.runtime.receiver
             await wait_for(lambda: rx.dropped_source >= foreign.sent, 5.0)
             assert rx.dropped_source == foreign.sent > 500
+            record_figure("foreign", "dropped_source", rx.dropped_source)
             assert r.runtime.assembler.packets <= r.lidar.good_sent
             # The post never reached the scan: no obstacle stop, and the car still drives.
             assert not set(r.stop_reasons(t_drive)) & {"obstacle", "ttc", "blind_zone"}
@@ -223,6 +232,10 @@ async def test_lidar_flood_10x(tmp_path: Path) -> None:
         assert flooded >= 5 * 753 * 3.0 * 0.5
         # ... memory stayed bounded: 3 s of it is ~27 MB of datagrams, none retained ...
         assert rss1 - rss0 < 5 * (1 << 20), (rss1 - rss0) / (1 << 20)
+        record_figure("flood", "rss_growth_mb_3s", (rss1 - rss0) / (1 << 20))
+        record_figure("flood", "datagrams_per_s", flooded / 3.0)
+        record_figure("flood", "scan_slot_drops", slot.dropped)
+        record_figure("flood", "lost_packets", rt.assembler.lost_packets)
         # ... the newest scan won: the last one published is the last one processed, and
         # every scan is either processed or counted as dropped.
         assert processed and processed[-1] == published[-1]

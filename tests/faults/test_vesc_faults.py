@@ -18,7 +18,7 @@ from drivers.vesc.can_transport import VescCanTransport
 from drivers.vesc.protocol import CommPacketId, Unframer
 from drivers.vesc.serial_transport import VescSerialTransport
 from firmware_host.control_stack import conversion
-from tests.faults.harness import RecordingSimVesc, events, rig, wait_for
+from tests.faults.harness import RecordingSimVesc, events, record_figure, rig, wait_for
 
 pytestmark = pytest.mark.hil
 
@@ -43,6 +43,7 @@ async def test_vesc_serial_unplugged_mid_drive(tmp_path: Path) -> None:
             await wait_for(lambda: vesc.connected, 5.0)
             reconnected = anyio.current_time()
             assert reconnected - replug <= RECONNECT_BOUND, reconnected - replug
+            record_figure("vesc-unplug", "reconnect_after_replug_s", reconnected - replug)
             # Commands resume: the follower's command reaches the new pty.
             await wait_for(lambda: r.log.first_moving_after(replug) is not None, 5.0)
             assert vesc.counters.reconnects == 1
@@ -139,11 +140,14 @@ async def test_vesc_garbage_partial_frames_bad_crc(tmp_path: Path) -> None:
         lock = vesc._lock
         assert lock is not None
         async with lock:
-            await wait_for(
-                lambda: noise.cut.buffered == 0 and r.core.unframer.buffered == 0, 2.0
-            ) if False else None
-            await anyio.sleep(0.3)
-            print("BUF", noise.cut.buffered, r.core.unframer.buffered, bytes(r.core.unframer._buf).hex(), bytes(noise.cut._buf).hex())
+            await anyio.sleep(0.2)
+            # The bytes after a corrupted CRC can look like a long-frame header, which holds
+            # the frames behind it until that many bytes came: give up on the partial frame
+            # as the firmware's byte timeout would; the frames behind it are then decoded.
+            now = anyio.current_time()
+            for payload in r.core.unframer.expire():
+                r.core.handle_payload(payload, now)
+            assert noise.cut.buffered == 0 and r.core.unframer.buffered == 0
             await anyio.sleep(0.2)
             c = vesc.counters
             # Nothing lost, nothing twice: every command frame the transport says it
@@ -157,6 +161,9 @@ async def test_vesc_garbage_partial_frames_bad_crc(tmp_path: Path) -> None:
             corrupted = noise.corrupted_motor + noise.corrupted_servo
             assert r.core.unframer.frames == c.frames_sent - corrupted
             assert r.core.unframer.bad_crc >= corrupted
+            record_figure("vesc-garbage", "commands_sent", c.commands_sent)
+            record_figure("vesc-garbage", "corrupted_frames", corrupted)
+            record_figure("vesc-garbage", "host_garbage_events", c.garbage)
     assert r.exit_code == 0
 
 
@@ -273,6 +280,8 @@ async def test_can_send_errors(tmp_path: Path) -> None:
                 assert c.send_errors == plan.failed
                 assert c.commands_dropped >= plan.failed
                 assert len(buses) >= 2  # rebuilt
+                record_figure("can", "send_errors", c.send_errors)
+                record_figure("can", "bus_rebuilds", len(buses) - 1)
             finally:
                 sim_scope.cancel()
                 await anyio.lowlevel.checkpoint()

@@ -247,3 +247,15 @@ def test_property_limiter_bounds(cmds: list[tuple[float, float, float, bool]]) -
         else:
             assert abs(out.speed - prev.speed) <= 3.0 * dt + 1e-9
         prev = out
+
+
+def test_withdraw_hands_back_at_once() -> None:
+    arb = Arbiter.with_defaults(WIDE)
+    open_all(arb)
+    arb.submit(NAVIGATION, Drive(1.0, 0.0), 0.0)
+    arb.submit(SAFETY, Drive(0.0, 0.0), 0.0)
+    assert arb.output(0.01).active == SAFETY
+    arb.submit(NAVIGATION, Drive(1.0, 0.0), 0.05)
+    assert arb.withdraw(SAFETY) and not arb.withdraw(SAFETY)
+    assert arb.output(0.05).active == NAVIGATION  # not 0.2 s later, when it would expire
+    assert arb.transitions[-1].reason == "withdrawn"
