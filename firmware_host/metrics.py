@@ -250,7 +250,16 @@ def find_stops(
             k = int(np.searchsorted(switch_t, t, side="right")) - 1
             tc = float(switch_t[k]) if k >= 0 else t
             j = int(np.clip(np.searchsorted(truth.t, tc), 0, len(truth) - 1))
-            out.append(StopEvent(t, tc, float(truth.x[i]), float(truth.y[i]), float(truth.yaw[i]), float(truth.speed[j])))
+            out.append(
+                StopEvent(
+                    t,
+                    tc,
+                    float(truth.x[i]),
+                    float(truth.y[i]),
+                    float(truth.yaw[i]),
+                    float(truth.speed[j]),
+                )
+            )
     return out
 
 
@@ -284,7 +293,11 @@ def path_entry_time(
             dx, dy = ox - truth.x[i], oy - truth.y[i]
             lon = c * dx + s * dy
             lat = -s * dx + c * dy
-            if abs(lat) <= half_width + o.radius and front <= lon + o.radius and lon - o.radius <= limit:
+            if (
+                abs(lat) <= half_width + o.radius
+                and front <= lon + o.radius
+                and lon - o.radius <= limit
+            ):
                 return t
     return None
 

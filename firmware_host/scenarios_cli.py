@@ -31,7 +31,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     run.add_argument("targets", nargs="+", metavar="SUITE|FILE", help="suites, files, directories")
     run.add_argument("--mode", choices=("lockstep", "hil"), default="lockstep")
     run.add_argument("--trials", type=int, help="trials per scenario (default: each file's)")
-    run.add_argument("--out", metavar="DIR", help="output directory (default runs/scenarios-<time>)")
+    run.add_argument(
+        "--out", metavar="DIR", help="output directory (default runs/scenarios-<time>)"
+    )
     run.add_argument(
         "--config", metavar="FILE", help="base runtime config (default: the shipped sim config)"
     )

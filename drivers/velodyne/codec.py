@@ -20,7 +20,10 @@ decoder, never raised (pre-3.0.29 firmware writes 0x21 on VLP-16s).
 
 from __future__ import annotations
 
+import itertools
 import math
+import struct
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -48,14 +51,17 @@ __all__ = [
     "RETURN_STRONGEST",
     "BytesLike",
     "PointBatch",
+    "RawPackets",
     "ReturnMode",
     "VelodyneDecodeError",
     "VelodyneDecoder",
     "check_packets",
     "decode_packet",
     "decode_packets",
+    "distance_table",
     "encode_packet",
     "encode_packets",
+    "offset_azimuth",
 ]
 
 log = structlog.get_logger(__name__)
@@ -75,6 +81,13 @@ RETURN_LAST = 2
 
 _MAX_AZIMUTH_CDEG = 36000  # 36000 (= 0) occurs in real captures; above it is garbage
 _CDEG_TO_RAD = math.pi / 18000.0
+
+# The 12 block headers (flag, azimuth) and the tail (timestamp, mode, product) in one
+# struct call: for a packet or two, that is far cheaper than numpy's per-call overhead.
+_HEADER = struct.Struct("<" + "HH96x" * BLOCKS_PER_PACKET + "IBB")
+_NHDR = 2 * BLOCKS_PER_PACKET
+_FLAGS = (BLOCK_FLAG,) * BLOCKS_PER_PACKET
+_SMALL_BATCH = 8  # up to this many packets per call, headers are parsed in Python
 
 PACKET_DTYPE = np.dtype(
     [
@@ -98,6 +111,7 @@ F32Array = npt.NDArray[np.float32]
 BoolArray = npt.NDArray[np.bool_]
 U8Array = npt.NDArray[np.uint8]
 U32Array = npt.NDArray[np.uint32]
+U16Array = npt.NDArray[np.uint16]
 
 
 class VelodyneDecodeError(ValueError):
@@ -183,6 +197,75 @@ class PointBatch:
         return int(self.distance.size)
 
 
+class RawPackets:
+    """Valid data packets decoded no further than their headers (``decode_raw``).
+
+    For a consumer that needs a few fields of some records (the 2-D scan fast path)
+    and would waste most of a full decode: ``distance_raw()`` is a zero-copy view of
+    the raw distances, ``firing_azimuth()`` holds exactly the values of
+    ``PointBatch.firing_azimuth``. Per-packet lists: ``timestamp_us``,
+    ``return_mode`` (the raw bytes) and ``dual``; ``spec`` is the model used.
+    """
+
+    __slots__ = ("_az", "_gap", "buffer", "dual", "n", "return_mode", "spec", "timestamp_us")
+
+    def __init__(
+        self,
+        buffer: BytesLike,
+        n: int,
+        spec: ModelSpec,
+        timestamp_us: list[int],
+        return_mode: list[int],
+        dual: list[bool],
+        az: F32Array,
+        gap: F32Array,
+    ) -> None:
+        self.buffer = buffer
+        self.n = n
+        self.spec = spec
+        self.timestamp_us = timestamp_us
+        self.return_mode = return_mode
+        self.dual = dual
+        self._az = az  # (n, 12) block azimuths (0.01 deg, 36000 read as 0)
+        self._gap = gap  # (n, 12) azimuth step to the next firing block (0.01 deg)
+
+    def distance_raw(self) -> U16Array:
+        """The raw distances (model units, 0 = no return), shape (n, 12, 32): a view."""
+        view: U16Array = np.ndarray(
+            (self.n, BLOCKS_PER_PACKET, RECORDS_PER_BLOCK),
+            dtype="<u2",
+            buffer=self.buffer,
+            offset=4,
+            strides=(DATA_PACKET_SIZE, 100, 3),
+        )
+        return view
+
+    def firing_azimuth_cdeg(self) -> F32Array:
+        """Per record (384 per packet), the rotor azimuth at its firing, 0.01 deg."""
+        return _interpolate(self._az, self._gap, _tables(self.spec))
+
+    def firing_azimuth(self) -> F32Array:
+        """Per record, as ``PointBatch.firing_azimuth`` (rad, float32)."""
+        faz: F32Array = self.firing_azimuth_cdeg() * _F_CDEG_TO_RAD
+        return faz
+
+    def subset(self, keep: Sequence[bool]) -> RawPackets:
+        """The packets where ``keep`` is True (a copy of their bytes)."""
+        mv = memoryview(self.buffer)
+        idx = [i for i, k in enumerate(keep) if k]
+        buf = b"".join(mv[i * DATA_PACKET_SIZE : (i + 1) * DATA_PACKET_SIZE] for i in idx)
+        return RawPackets(
+            buf,
+            len(idx),
+            self.spec,
+            [self.timestamp_us[i] for i in idx],
+            [self.return_mode[i] for i in idx],
+            [self.dual[i] for i in idx],
+            self._az[idx],
+            self._gap[idx],
+        )
+
+
 def _model_arg(model: str | ModelSpec | None) -> ModelSpec | None:
     if model is None or (isinstance(model, str) and model.lower() == "auto"):
         return None
@@ -233,9 +316,24 @@ class VelodyneDecoder:
         except Exception as exc:  # the contract: nothing but VelodyneDecodeError escapes
             raise VelodyneDecodeError(f"undecodable data packet: {exc!r}") from exc
 
+    def decode_raw(self, buffer: BytesLike, n: int) -> RawPackets:
+        """Validate ``n`` concatenated packets and decode only their headers.
+
+        The same checks, counters and errors as ``decode_many`` (without
+        ``skip_invalid``), for a consumer that needs a few fields of a few records:
+        the 2-D scan fast path reads the raw distances and block azimuths itself.
+        """
+        try:
+            return self._decode_raw(buffer, n)
+        except VelodyneDecodeError:
+            raise
+        except Exception as exc:  # the contract: nothing but VelodyneDecodeError escapes
+            raise VelodyneDecodeError(f"undecodable data packet: {exc!r}") from exc
+
     # ------------------------------------------------------------------ internals
 
-    def _decode(self, buffer: BytesLike, n: int, skip_invalid: bool) -> PointBatch:
+    @staticmethod
+    def _check_count(buffer: BytesLike, n: int) -> int:
         if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 1:
             raise VelodyneDecodeError(f"packet count must be a positive integer, got {n!r}")
         n = int(n)
@@ -245,6 +343,10 @@ class VelodyneDecoder:
                 f"buffer of {size} bytes is too short for {n} data packets of "
                 f"{DATA_PACKET_SIZE} bytes"
             )
+        return n
+
+    def _decode(self, buffer: BytesLike, n: int, skip_invalid: bool) -> PointBatch:
+        n = self._check_count(buffer, n)
         raw = np.frombuffer(buffer, dtype=PACKET_DTYPE, count=n)
         blocks = raw["blocks"]
         az_raw = blocks["azimuth"]
@@ -261,12 +363,60 @@ class VelodyneDecoder:
             n = int(raw.size)
             blocks = raw["blocks"]
             az_raw = blocks["azimuth"]
-
-        product = raw["product_id"]
         mode = raw["return_mode"]
+        spec = self._account(raw["product_id"].tolist(), mode.tolist())
+        return _geometry(raw, n, spec, mode, az_raw, blocks)
+
+    def _decode_raw(self, buffer: BytesLike, n: int) -> RawPackets:
+        n = self._check_count(buffer, n)
+        if n <= _SMALL_BATCH:
+            # A few packets: the headers through struct and plain ints cost less than
+            # the dozen numpy calls of the vectorised form (each a few us at this size).
+            azimuths: list[int] = []
+            stamps: list[int] = []
+            modes: list[int] = []
+            products: list[int] = []
+            for i in range(n):
+                h = _HEADER.unpack_from(buffer, i * DATA_PACKET_SIZE)
+                az = h[1:_NHDR:2]
+                if h[0:_NHDR:2] != _FLAGS or max(az) > _MAX_AZIMUTH_CDEG:
+                    raw = np.frombuffer(buffer, dtype=PACKET_DTYPE, count=n)
+                    raise VelodyneDecodeError(_describe_bad(raw, i, n))
+                azimuths.extend(az)
+                stamps.append(h[_NHDR])
+                modes.append(h[_NHDR + 1])
+                products.append(h[_NHDR + 2])
+            spec = self._account(products, modes)
+            dual = [m == _DUAL for m in modes]
+            az_f, gap_f = _block_gaps_py(azimuths, dual)
+            return RawPackets(buffer, n, spec, stamps, modes, dual, az_f, gap_f)
+        raw = np.frombuffer(buffer, dtype=PACKET_DTYPE, count=n)
+        blocks = raw["blocks"]
+        az_raw = blocks["azimuth"]
+        bad = (blocks["flag"] != BLOCK_FLAG).any(axis=1) | (az_raw > _MAX_AZIMUTH_CDEG).any(axis=1)
+        if bad.any():
+            raise VelodyneDecodeError(_describe_bad(raw, int(np.argmax(bad)), n))
+        mode = raw["return_mode"]
+        modes = mode.tolist()
+        spec = self._account(raw["product_id"].tolist(), modes)
+        dual_arr = mode == _DUAL
+        az_i, gap_i = _block_gaps(az_raw, dual_arr)
+        return RawPackets(
+            buffer,
+            n,
+            spec,
+            raw["timestamp"].tolist(),
+            modes,
+            dual_arr.tolist(),
+            az_i.astype(np.float32),
+            gap_i.astype(np.float32),
+        )
+
+    def _account(self, products: list[int], modes: list[int]) -> ModelSpec:
+        """The model for a batch of valid packets; counts mismatches and unknown modes."""
         spec = self.model
         if spec is None:
-            first = int(product[0])
+            first = products[0]
             spec = model_for_product_id(first)
             if spec is None:
                 name = PRODUCT_IDS.get(first, "unknown")
@@ -275,22 +425,23 @@ class VelodyneDecoder:
                     "decodes; configure the model (VLP-16, Puck LITE, Puck Hi-Res, "
                     "VLP-32C, HDL-32E)"
                 )
-        mismatched = int(np.count_nonzero(product != spec.product_id))
+        pid = spec.product_id
+        mismatched = [p for p in products if p != pid]
         if mismatched:
-            self._note_mismatch(spec, int(product[np.argmax(product != spec.product_id)]))
-            self.model_mismatches += mismatched
-        known_mode = (mode >= 0x37) & (mode <= 0x39)
-        if not known_mode.all():
-            self.unknown_return_modes += int(np.count_nonzero(~known_mode))
+            self._note_mismatch(spec, mismatched[0])
+            self.model_mismatches += len(mismatched)
+        unknown = [m for m in modes if not 0x37 <= m <= 0x39]
+        if unknown:
+            self.unknown_return_modes += len(unknown)
             if not self._mode_logged:
                 self._mode_logged = True
                 log.warning(
                     "velodyne_unknown_return_mode",
-                    return_mode=f"0x{int(mode[np.argmax(~known_mode)]):02X}",
+                    return_mode=f"0x{unknown[0]:02X}",
                     treated_as="strongest",
                 )
-        self.packets += n
-        return _geometry(raw, n, spec, mode, az_raw, blocks)
+        self.packets += len(products)
+        return spec
 
     def _note_mismatch(self, spec: ModelSpec, product: int) -> None:
         if self._mismatch_logged:
@@ -333,6 +484,7 @@ class _Tables:
         lut = np.arange(65536, dtype=np.float64) * spec.distance_unit
         lut[0] = np.nan
         self.distance_lut = lut.astype(np.float32)
+        self.distance_lut.setflags(write=False)
         self.gap_fraction = spec.slot_gap_fraction.astype(np.float32).reshape(
             BLOCKS_PER_PACKET, RECORDS_PER_BLOCK
         )
@@ -350,6 +502,7 @@ class _Tables:
             "kind_strongest": np.full(POINTS_PER_PACKET, RETURN_STRONGEST, dtype=np.uint8),
             "kind_last": np.full(POINTS_PER_PACKET, RETURN_LAST, dtype=np.uint8),
             "no_duplicate": np.zeros(POINTS_PER_PACKET, dtype=np.bool_),
+            "az_offset": self.az_offset,
         }
         self._tiled: dict[str, npt.NDArray[Any]] = {}
         self._capacity = 0
@@ -397,36 +550,11 @@ def _geometry(
     any_dual = bool(dual.any())
     all_dual = any_dual and bool(dual.all())
 
-    # Azimuth gap to the next firing block (0.01 deg), integer arithmetic with the
-    # wrap done by adding 36000 (np.mod is slow). The last block reuses the previous
-    # gap, as the ROS driver does. Dual: block pairs share one azimuth.
-    az = az_raw.astype(np.int32)
-    az -= 36000 * (az == 36000)
-    gap = np.empty((n, BLOCKS_PER_PACKET), dtype=np.int32)
-    if not all_dual:
-        d = az[:, 1:] - az[:, :-1]
-        d += 36000 * (d < 0)
-        gap[:, :-1] = d
-        gap[:, -1] = d[:, -1]
-    if any_dual:
-        pair = az[:, ::2]
-        dp = pair[:, 1:] - pair[:, :-1]
-        dp += 36000 * (dp < 0)
-        gpair = np.empty((n, BLOCKS_PER_PACKET // 2), dtype=np.int32)
-        gpair[:, :-1] = dp
-        gpair[:, -1] = dp[:, -1]
-        gdual = np.repeat(gpair, 2, axis=1)
-        gap = gdual if all_dual else np.where(dual[:, None], gdual, gap)
-
-    faz = az.astype(np.float32)[:, :, None] + gap.astype(np.float32)[:, :, None] * tab.gap_fraction
-    faz -= _F36000 * (faz >= _F36000)
-    faz_flat = faz.reshape(-1)
+    az, gap = _block_gaps(az_raw, dual, any_dual, all_dual)
+    faz_flat = _interpolate(az.astype(np.float32), gap.astype(np.float32), tab)
     firing_azimuth = faz_flat * _F_CDEG_TO_RAD
     if tab.has_offsets:
-        paz = faz_flat + np.tile(tab.az_offset, n)
-        paz += _F36000 * (paz < 0)
-        paz -= _F36000 * (paz >= _F36000)
-        azimuth = paz * _F_CDEG_TO_RAD
+        azimuth = offset_azimuth(faz_flat, tab.tile("az_offset", n))
     else:
         azimuth = firing_azimuth
 
@@ -493,6 +621,89 @@ def _geometry(
         packet_product_id=raw["product_id"].copy(),
         model=spec.name,
     )
+
+
+def _block_gaps(
+    az_raw: npt.NDArray[np.uint16],
+    dual: BoolArray,
+    any_dual: bool | None = None,
+    all_dual: bool | None = None,
+) -> tuple[npt.NDArray[np.int32], npt.NDArray[np.int32]]:
+    """Block azimuths (36000 read as 0) and the gap to the next firing block (0.01 deg).
+
+    Integer arithmetic, with the wrap done by adding 36000 (np.mod is slow). The last
+    block reuses the previous gap, as the ROS driver does. Dual: block pairs share one
+    azimuth, and the gap is the pair-to-pair step.
+    """
+    n = az_raw.shape[0]
+    if any_dual is None:
+        any_dual = bool(dual.any())
+    if all_dual is None:
+        all_dual = any_dual and bool(dual.all())
+    az = az_raw.astype(np.int32)
+    az -= 36000 * (az == 36000)
+    gap = np.empty((n, BLOCKS_PER_PACKET), dtype=np.int32)
+    if not all_dual:
+        d = az[:, 1:] - az[:, :-1]
+        d += 36000 * (d < 0)
+        gap[:, :-1] = d
+        gap[:, -1] = d[:, -1]
+    if any_dual:
+        pair = az[:, ::2]
+        dp = pair[:, 1:] - pair[:, :-1]
+        dp += 36000 * (dp < 0)
+        gpair = np.empty((n, BLOCKS_PER_PACKET // 2), dtype=np.int32)
+        gpair[:, :-1] = dp
+        gpair[:, -1] = dp[:, -1]
+        gdual = np.repeat(gpair, 2, axis=1)
+        gap = gdual if all_dual else np.where(dual[:, None], gdual, gap)
+    return az, gap
+
+
+def _block_gaps_py(azimuths: list[int], dual: list[bool]) -> tuple[F32Array, F32Array]:
+    """``_block_gaps`` for a few packets in plain ints (the same integers), as float32."""
+    az = [0 if a == 36000 else a for a in azimuths]
+    gaps: list[int] = []
+    for i, is_dual in enumerate(dual):
+        a = az[i * BLOCKS_PER_PACKET : (i + 1) * BLOCKS_PER_PACKET]
+        if is_dual:
+            pair = a[0::2]
+            d = [(y - x) % 36000 for x, y in itertools.pairwise(pair)]
+            d.append(d[-1])
+            gaps.extend([g for g in d for _ in (0, 1)])
+        else:
+            d = [(y - x) % 36000 for x, y in itertools.pairwise(a)]
+            d.append(d[-1])
+            gaps.extend(d)
+    both = np.array(az + gaps, dtype=np.float32).reshape(2, len(dual), BLOCKS_PER_PACKET)
+    return both[0], both[1]
+
+
+def _interpolate(az: F32Array, gap: F32Array, tab: _Tables) -> F32Array:
+    """Per record, the rotor azimuth at its firing (0.01 deg, float32, in [0, 36000)).
+
+    Float32 arithmetic: float64 and float modulo cost several times more, for
+    precision far below the sensor's 0.01 deg.
+    """
+    faz = az[:, :, None] + gap[:, :, None] * tab.gap_fraction
+    np.subtract(faz, _F36000, out=faz, where=faz >= _F36000)
+    flat: F32Array = faz.reshape(-1)
+    return flat
+
+
+def offset_azimuth(firing_cdeg: F32Array, offset_cdeg: F32Array) -> F32Array:
+    """A record's own azimuth (rad, float32, [0, 2 pi)) from its firing azimuth and its
+    laser's azimuth offset (both 0.01 deg); elementwise, so any subset gives the same."""
+    paz = firing_cdeg + offset_cdeg
+    paz += _F36000 * (paz < 0)
+    paz -= _F36000 * (paz >= _F36000)
+    rad: F32Array = paz * _F_CDEG_TO_RAD
+    return rad
+
+
+def distance_table(spec: ModelSpec) -> F32Array:
+    """Metres per raw distance count 0..65535 for ``spec`` (nan at 0); read-only, shared."""
+    return _tables(spec).distance_lut
 
 
 _DUAL_KIND = np.tile(

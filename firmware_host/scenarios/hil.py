@@ -58,6 +58,57 @@ def read_commands(path: Path) -> CommandLog:
     return log
 
 
+def _prepare(scenario: Scenario, out_dir: Path) -> None:
+    if not scenario.source or not Path(scenario.source).is_file():
+        raise ScenarioError(["HIL mode needs the scenario as a file"], scenario.source or "?")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for stale in ("car.json", "truth.csv", "commands.csv"):
+        (out_dir / stale).unlink(missing_ok=True)
+
+
+def _spawn_car(
+    scenario: Scenario,
+    config_path: Path,
+    seed: int,
+    out_dir: Path,
+    port: int,
+    vesc_link: str,
+    fifo: str,
+) -> subprocess.Popen[bytes]:
+    """Start the scenario's simulated car process."""
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "firmware_host.scenarios.hil_car",
+            "--scenario",
+            str(scenario.source),
+            "--config",
+            str(config_path),
+            "--seed",
+            str(seed),
+            "--out",
+            str(out_dir),
+            "--lidar-port",
+            str(port),
+            "--vesc",
+            vesc_link,
+            "--joystick",
+            fifo,
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=(out_dir / "simcar.stderr").open("w"),
+        start_new_session=True,
+    )
+
+
+def _read_t0(out_dir: Path) -> float | None:
+    try:
+        return float(json.loads((out_dir / "car.json").read_text())["t0"])
+    except (OSError, ValueError, KeyError):
+        return None
+
+
 async def run_hil(
     scenario: Scenario,
     cfg: Config,
@@ -71,11 +122,7 @@ async def run_hil(
     """Run one trial of ``scenario`` in real time; truth goes to ``out_dir``."""
     from firmware_host.runtime import Runtime
 
-    if not scenario.source or not Path(scenario.source).is_file():
-        raise ScenarioError(["HIL mode needs the scenario as a file"], scenario.source or "?")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    for stale in ("car.json", "truth.csv", "commands.csv"):
-        (out_dir / stale).unlink(missing_ok=True)
+    _prepare(scenario, out_dir)
     limit = run_limit(scenario)
     with tempfile.TemporaryDirectory(prefix="racecar-hil-") as tmp:
         port = free_udp_port()
@@ -91,40 +138,19 @@ async def run_hil(
         )
         # The car's FIFO must exist before the runtime's joystick driver looks for it.
         os.mkfifo(fifo)
-        car = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "firmware_host.scenarios.hil_car",
-                "--scenario",
-                str(scenario.source),
-                "--config",
-                str(config_path),
-                "--seed",
-                str(seed),
-                "--out",
-                str(out_dir),
-                "--lidar-port",
-                str(port),
-                "--vesc",
-                vesc_link,
-                "--joystick",
-                fifo,
-            ],
-            stdout=subprocess.DEVNULL,
-            stderr=(out_dir / "simcar.stderr").open("w"),
-            start_new_session=True,
-        )
+        car = _spawn_car(scenario, config_path, seed, out_dir, port, vesc_link, fifo)
         runtime = Runtime(run_cfg, startup_timeout=startup_timeout)
         enable_mono = math.nan
         code = 1
         wall0 = time.perf_counter()
         try:
             async with anyio.create_task_group() as tg:
+                stopped = anyio.Event()
 
                 async def drive() -> None:
                     nonlocal code
                     code = await runtime.run()
+                    stopped.set()
 
                 tg.start_soon(drive)
                 t0: float | None = None
@@ -136,10 +162,7 @@ async def run_hil(
                     if math.isnan(enable_mono) and runtime.stack.arbiter.gate(NAVIGATION):
                         enable_mono = now
                     if t0 is None:
-                        try:
-                            t0 = float(json.loads((out_dir / "car.json").read_text())["t0"])
-                        except (OSError, ValueError, KeyError):
-                            pass
+                        t0 = _read_t0(out_dir)
                     if progress is not None and t0 is not None and now - t0 >= next_progress:
                         progress(scenario.name, trial, now - t0, time.perf_counter() - wall0)
                         next_progress = now - t0 + 0.25
@@ -147,8 +170,7 @@ async def run_hil(
                         break
                 runtime.request_stop("scenario over")
                 with anyio.move_on_after(5.0):  # the runtime's clean stop: its zero goes out
-                    while runtime.exit_code is None:
-                        await anyio.sleep(0.01)
+                    await stopped.wait()
                 tg.cancel_scope.cancel()
         finally:
             if car.poll() is None:

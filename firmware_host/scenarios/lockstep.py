@@ -24,17 +24,25 @@ all 384 records of every packet costs ~135 us, the whole budget for a packet is 
   see ``firmware_host.scenarios.setup``) that is the one ring the projector keeps; in
   ``band`` mode the rings whose beams can be inside ``[z_min, z_max]`` somewhere between
   ``range_min`` and ``range_max``. The other records are "no return", which the
-  projector would have dropped anyway, so the scans are the same. Their noise and
-  dropout draws still come from the same generator (the random streams differ from
-  HIL's, the statistics do not).
-- **Packets are cast in groups of** :data:`PACKETS_PER_STEP` (8 packets, 10.6 ms): one
-  ray-cast call per group, at the car's pose and the obstacles' positions at the
-  group's mid time (at most 5.3 ms off: 1.1 cm at 2 m/s). Each record keeps its own
-  azimuth at its own firing time.
-- **Commands take effect at the end of the group** in which their scan completed
-  (0-10.6 ms after it; HIL measures a scan-to-frame latency of a few ms).
-- The vehicle integrates with 5 ms steps (HIL's simulated car uses 2 ms); the motion
-  is exact arc integration either way.
+  projector would have dropped anyway, so the scans are the same.
+- **Packets are made in groups:** :data:`PACKETS_PER_CAST` (16 packets, 21 ms) per
+  ray-cast call, at the car's pose predicted (arc extrapolation of its state) for the
+  group's mid time and the obstacles there (the edge packets are up to 10.6 ms off: 1 cm
+  at 1 m/s); each record keeps its own azimuth at its own firing time. The flaws are
+  ``next_packet``'s, drawn a group at a time (same distributions; the random streams
+  differ from HIL's). :data:`PACKETS_PER_STEP` (32) packets go to the assembler per call.
+- **Event order is exact:** the assembler returns each scan with the arrival time of
+  its last packet, and the loop then runs, in time order, the scans (at that time),
+  the output ticks, the telemetry polls, the truth samples and the dead-man press,
+  stepping the car to each. Commands take effect when their scan completes (zero
+  latency; HIL measures a few ms).
+- The vehicle integrates with steps of at most 10 ms between those events (HIL's car
+  uses 2 ms; exact arc integration either way); truth is written at the output loop's
+  50 Hz (HIL: 100 Hz). The GET_VALUES round trip is done when the safety step reads
+  the telemetry, with the motion the VESC had at the poll's time.
+
+Measured (``racecar scenarios run quick seed/long_right_v1_d1.toml``, machine load ~1):
+22-27x real time on the vector worlds; ~11x on the building_31 occupancy grid.
 """
 
 from __future__ import annotations
@@ -194,7 +202,9 @@ class GroupedLidar(VLP16Model):
         dist = np.zeros((n, BLOCKS_PER_PACKET * RECORDS_PER_BLOCK))
         dist[:, self._sel] = np.where(no_return, 0.0, r)
         block_az = self.rotor_azimuth_deg(t_pkt[:, None] + self._first_t[None, :])
-        stamps = (self.timestamp_offset_us + np.round((t_pkt - self.t0) * 1e6).astype(np.int64)) % HOUR_US
+        stamps = (
+            self.timestamp_offset_us + np.round((t_pkt - self.t0) * 1e6).astype(np.int64)
+        ) % HOUR_US
         self.sent += n
         return PacketBatch(
             t_send[keep], block_az, dist.reshape(n, BLOCKS_PER_PACKET, RECORDS_PER_BLOCK), stamps
@@ -236,8 +246,12 @@ class PacketBatch:
         """(the packets sent by ``t``, the rest); send times are monotonic."""
         k = int(np.searchsorted(self.t_send, t, side="right"))
         return (
-            PacketBatch(self.t_send[:k], self.azimuth_deg[:k], self.distance_m[:k], self.timestamp_us[:k]),
-            PacketBatch(self.t_send[k:], self.azimuth_deg[k:], self.distance_m[k:], self.timestamp_us[k:]),
+            PacketBatch(
+                self.t_send[:k], self.azimuth_deg[:k], self.distance_m[:k], self.timestamp_us[:k]
+            ),
+            PacketBatch(
+                self.t_send[k:], self.azimuth_deg[k:], self.distance_m[k:], self.timestamp_us[k:]
+            ),
         )
 
 
@@ -276,7 +290,9 @@ class LockstepSim:
         self.caster = RayCaster(self.world, max_range=flaws.max_range)
         spec_probe = VLP16Model(self.caster, seed=0)
         spec = spec_probe.spec
-        elev = [math.radians(spec.elevation_deg[spec.laser_of_ring[r]]) for r in range(spec.n_lasers)]
+        elev = [
+            math.radians(spec.elevation_deg[spec.laser_of_ring[r]]) for r in range(spec.n_lasers)
+        ]
         self.rings = usable_rings(cfg, elev, spec.horizontal_ring)
         self.lidar = GroupedLidar(
             self.caster, mount=mount_pose(cfg), flaws=flaws, seed=seed, rings=self.rings
@@ -351,9 +367,9 @@ class LockstepSim:
         """``Runtime._route`` and the follower and safety tasks, for scans ready at ``now``."""
         rotation = self.cfg.lidar.trigger == "rotation"
         for scan in scans:
-            if scan.sector == FOLLOWER_SECTOR or (scan.sector is None and rotation):
-                if self.stack.on_side_scan(scan, now) is not None:
-                    self.send_output(now)
+            side = scan.sector == FOLLOWER_SECTOR or (scan.sector is None and rotation)
+            if side and self.stack.on_side_scan(scan, now) is not None:
+                self.send_output(now)
             if scan.sector == SAFETY_SECTOR or (scan.sector is None and rotation):
                 tel = self._telemetry()
                 fresh = tel is not None and now - tel.received <= self.cfg.vesc.telemetry_stale
@@ -401,6 +417,7 @@ class LockstepSim:
         goal_time: float | None = None
         self.out_dir.mkdir(parents=True, exist_ok=True)
         wall0 = time.perf_counter()
+        cpu0 = time.process_time()
         next_progress = wall0
         lid = self.lidar
         with TruthWriter(self.out_dir, self.world.obstacles, min_interval=0.0) as truth:
@@ -468,6 +485,7 @@ class LockstepSim:
                         next_progress = now + 0.25
             truth.record(self.vehicle.state)
         wall = time.perf_counter() - wall0
+        cpu = time.process_time() - cpu0
         if self.progress is not None:
             self.progress(sc.name, self.trial, self.t, wall)
         self.commands.write(self.out_dir / "commands.csv")
@@ -481,6 +499,7 @@ class LockstepSim:
             enable_time=enable_at,
             sim_time=self.t,
             wall_time=wall,
+            cpu_time=cpu,
             goal_time=goal_time,
         )
 

@@ -102,9 +102,7 @@ def run_metrics(scenario: Scenario, cfg: Config, world: World, record: RunRecord
     events: list[dict[str, Any]] = []
     false_stops = 0
     for ev in stops:
-        clear = clearance_ahead(
-            caster, ev.x, ev.y, ev.yaw, ev.t, front=front, half_width=corridor
-        )
+        clear = clearance_ahead(caster, ev.x, ev.y, ev.yaw, ev.t, front=front, half_width=corridor)
         j = int(np.clip(np.searchsorted(truth.t, ev.t_command), 0, len(truth) - 1))
         clear_cmd = clearance_ahead(
             caster,
@@ -138,14 +136,18 @@ def run_metrics(scenario: Scenario, cfg: Config, world: World, record: RunRecord
             next_t = t + CLEARANCE_EVERY
             min_clear = min(
                 min_clear,
-                clearance_around(caster, float(truth.x[i]), float(truth.y[i]), float(truth.yaw[i]), t, box),
+                clearance_around(
+                    caster, float(truth.x[i]), float(truth.y[i]), float(truth.yaw[i]), t, box
+                ),
             )
 
     # The runner's own goal check (at its step) first: the last truth row may be just short.
     goal_t: float | None = record.goal_time
     if scenario.goal is not None and goal_t is None:
         inside = [
-            i for i in range(len(truth)) if goal_reached(scenario, float(truth.x[i]), float(truth.y[i]))
+            i
+            for i in range(len(truth))
+            if goal_reached(scenario, float(truth.x[i]), float(truth.y[i]))
         ]
         goal_t = float(truth.t[inside[0]]) if inside else None
 

@@ -55,6 +55,7 @@ class RunRecord:
     enable_time: float
     sim_time: float = 0.0
     wall_time: float = 0.0
+    cpu_time: float | None = None  # this process's CPU seconds (lockstep only)
     goal_time: float | None = None
     exit_code: int = 0
     notes: list[str] = field(default_factory=list)

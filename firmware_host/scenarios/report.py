@@ -90,10 +90,15 @@ def report_markdown(doc: Mapping[str, Any], plots: Sequence[str] = ()) -> str:
         "# Scenario report",
         "",
         f"Mode: {doc['mode']}. Trials per scenario: "
-        + ", ".join(sorted({str(e['trials']) for e in sc})) + ". "
+        + ", ".join(sorted({str(e["trials"]) for e in sc}))
+        + ". "
         + f"Passed: {sum(1 for e in sc if e['passed'])} of "
         f"{sum(1 for e in sc if not e['skipped'])} run"
-        + (f", {sum(1 for e in sc if e['skipped'])} skipped." if any(e["skipped"] for e in sc) else "."),
+        + (
+            f", {sum(1 for e in sc if e['skipped'])} skipped."
+            if any(e["skipped"] for e in sc)
+            else "."
+        ),
         "",
         "Values are trial means ± standard deviation across seeds; errors are from the",
         "simulator's ground truth (the car's distance to the followed wall minus the desired one).",
@@ -214,7 +219,11 @@ def _trajectory(plt: Any, r: ScenarioResult, pdir: Path, out: Path) -> str:
         g = world.grid
         x0, y0, x1, y1 = g.bounds()
         ax.imshow(
-            g.occupied, origin="lower", extent=(x0, x1, y0, y1), cmap="Greys", interpolation="nearest"
+            g.occupied,
+            origin="lower",
+            extent=(x0, x1, y0, y1),
+            cmap="Greys",
+            interpolation="nearest",
         )
     for seg in world.segments:
         ax.plot([seg[0], seg[2]], [seg[1], seg[3]], color="k", lw=1)
@@ -232,11 +241,12 @@ def _trajectory(plt: Any, r: ScenarioResult, pdir: Path, out: Path) -> str:
         pts = np.array([o.position(t) for t in np.linspace(0.0, t_end, 50)])
         ax.plot(pts[:, 0], pts[:, 1], color="tab:orange", lw=0.5)
         ax.add_patch(plt.Circle(pts[-1], o.radius, color="tab:orange", alpha=0.6))
-    g = r.scenario.goal
-    if g is not None:
-        ax.add_patch(plt.Circle((g.x, g.y), g.radius, fill=False, color="tab:green"))
-    if xs and world.grid is not None:
-        pad = 3.0
+    goal = r.scenario.goal
+    if goal is not None:
+        ax.add_patch(plt.Circle((goal.x, goal.y), goal.radius, fill=False, color="tab:green"))
+    if xs:
+        # Zoom on the run (a building map or a long loop dwarfs a short drive).
+        pad = 2.0
         ax.set_xlim(min(xs) - pad, max(xs) + pad)
         ax.set_ylim(min(ys) - pad, max(ys) + pad)
     ax.set_aspect("equal")

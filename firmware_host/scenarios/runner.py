@@ -96,8 +96,10 @@ class ScenarioResult:
     @property
     def passed(self) -> bool:
         """Every trial passed (a skipped scenario has not passed, and does not fail)."""
-        return self.skipped is None and bool(self.per_trial) and all(
-            t["passed"] for t in self.per_trial
+        return (
+            self.skipped is None
+            and bool(self.per_trial)
+            and all(t["passed"] for t in self.per_trial)
         )
 
     @property
@@ -164,6 +166,7 @@ def run_scenario(
                 "sim_time_s": round(rec.sim_time, 3),
                 "wall_time_s": round(rec.wall_time, 3),
                 "speedup": round(rec.speedup, 2) if math.isfinite(rec.speedup) else None,
+                "cpu_time_s": None if rec.cpu_time is None else round(rec.cpu_time, 3),
                 "notes": rec.notes,
             }
         )
@@ -240,7 +243,9 @@ def run_scenarios(
     names = [s.name for s in scenarios]
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:
-        raise ScenarioError([f"duplicate scenario names: {', '.join(dup)}"], "racecar scenarios run")
+        raise ScenarioError(
+            [f"duplicate scenario names: {', '.join(dup)}"], "racecar scenarios run"
+        )
     line = ProgressLine(stream, len(scenarios)) if stream is not None else None
     results = []
     t0 = time.perf_counter()

@@ -61,6 +61,7 @@ The schema (all lengths m, times s, angles rad unless the key says ``_deg``)::
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import re
@@ -291,7 +292,12 @@ class _Checker:
             return default
         if (lo is not None and v < lo) or (hi is not None and v > hi):
             rng = " and ".join(
-                s for s in (f">= {lo}" if lo is not None else "", f"<= {hi}" if hi is not None else "") if s
+                s
+                for s in (
+                    f">= {lo}" if lo is not None else "",
+                    f"<= {hi}" if hi is not None else "",
+                )
+                if s
             )
             self.errors.append(f"{path}.{key}: {v!r} is out of range; allowed {rng}")
             return default
@@ -318,7 +324,9 @@ class _Checker:
             return default
         return v
 
-    def boolean(self, t: Mapping[str, Any], key: str, path: str, default: bool | None) -> bool | None:
+    def boolean(
+        self, t: Mapping[str, Any], key: str, path: str, default: bool | None
+    ) -> bool | None:
         if key not in t:
             return default
         v = t[key]
@@ -421,7 +429,7 @@ def _obstacle(c: _Checker, raw: Any, where: str) -> ObstacleSpec | None:
             c.errors.append(f"{where}: give either path or x and y, not both")
         path = c.rows(raw["path"], 3, f"{where}.path")
         ts = [p[0] for p in path]
-        if any(b <= a for a, b in zip(ts, ts[1:], strict=False)):
+        if any(b <= a for a, b in itertools.pairwise(ts)):
             c.errors.append(f"{where}.path: the times (first column) must be strictly increasing")
     else:
         x = c.number(raw, "x", where, None, required=True)
@@ -457,7 +465,9 @@ def parse_scenario(raw: Mapping[str, Any], source: str = "scenario") -> Scenario
     c = _Checker()
     for k in raw:
         if k not in _TOP_KEYS:
-            c.errors.append(f"{k}: unknown key; known top-level keys are: {', '.join(sorted(_TOP_KEYS))}")
+            c.errors.append(
+                f"{k}: unknown key; known top-level keys are: {', '.join(sorted(_TOP_KEYS))}"
+            )
     name = c.string(raw, "name", "scenario") if "name" in raw else None
     if name is None:
         if "name" not in raw:
@@ -484,7 +494,9 @@ def parse_scenario(raw: Mapping[str, Any], source: str = "scenario") -> Scenario
         if x is not None and y is not None:
             goal = GoalSpec(x, y, r if r is not None else 0.5)
 
-    t = c.table(raw.get("run"), "run", {"timeout", "duration", "trials", "seed", "settle", "enable_at"})
+    t = c.table(
+        raw.get("run"), "run", {"timeout", "duration", "trials", "seed", "settle", "enable_at"}
+    )
     d = RunSpec()
     run = RunSpec(
         timeout=c.number(t, "timeout", "run", d.timeout, lo=0.0, lo_open=True) or d.timeout,
@@ -518,7 +530,9 @@ def parse_scenario(raw: Mapping[str, Any], source: str = "scenario") -> Scenario
         ):
             lidar["burst_packets"] = (bp[0], bp[1])
         else:
-            c.errors.append(f"lidar.burst_packets: expected [min, max] integers, 1 <= min <= max, got {bp!r}")
+            c.errors.append(
+                f"lidar.burst_packets: expected [min, max] integers, 1 <= min <= max, got {bp!r}"
+            )
     ideal = c.boolean(t, "ideal", "lidar", None)
     if ideal is not None:
         lidar["ideal"] = ideal

@@ -23,6 +23,8 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
+import numpy as np
+
 from drivers.sim.lidar_model import LidarFlaws, MountPose
 from drivers.sim.obstacles import Obstacle
 from drivers.sim.world import Pose2D, World, load_world
@@ -122,7 +124,7 @@ def build_world(scenario: Scenario) -> World:
         kwargs: dict[str, Any] = {}
         if w.wall_height is not None:
             kwargs["wall_height"] = w.wall_height
-        world = World(name=scenario.name, segments=list(w.walls), **kwargs)
+        world = World(name=scenario.name, segments=np.array(w.walls, dtype=np.float64), **kwargs)
     return world.with_obstacles(obstacles(scenario))
 
 

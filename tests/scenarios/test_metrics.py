@@ -17,14 +17,18 @@ from firmware_host.scenarios.setup import build_world, runtime_config
 FRONT = 0.4375  # the simulated car's front edge ahead of the rear axle (VehicleParams)
 
 
-def write_truth(path: Path, t: Any, x: Any, y: Any, yaw: Any, speed: Any, collided: Any = None) -> None:
+def write_truth(
+    path: Path, t: Any, x: Any, y: Any, yaw: Any, speed: Any, collided: Any = None
+) -> None:
     path.mkdir(parents=True, exist_ok=True)
     n = len(t)
     col = np.zeros(n) if collided is None else np.asarray(collided)
     with (path / "truth.csv").open("w") as f:
         f.write("t,x,y,yaw,speed,steering,collided\n")
         for i in range(n):
-            f.write(f"{t[i]:.6f},{x[i]:.6f},{y[i]:.6f},{yaw[i]:.6f},{speed[i]:.6f},0,{int(col[i])}\n")
+            f.write(
+                f"{t[i]:.6f},{x[i]:.6f},{y[i]:.6f},{yaw[i]:.6f},{speed[i]:.6f},0,{int(col[i])}\n"
+            )
 
 
 def scenario(**extra: Any) -> Any:
@@ -39,8 +43,12 @@ def scenario(**extra: Any) -> Any:
     return parse_scenario(raw, "synthetic.toml")
 
 
-def record(tmp: Path, commands: CommandLog | None = None, goal_time: float | None = None) -> RunRecord:
-    return RunRecord("synthetic", 0, 1, "lockstep", tmp, commands or CommandLog(), 0.0, goal_time=goal_time)
+def record(
+    tmp: Path, commands: CommandLog | None = None, goal_time: float | None = None
+) -> RunRecord:
+    return RunRecord(
+        "synthetic", 0, 1, "lockstep", tmp, commands or CommandLog(), 0.0, goal_time=goal_time
+    )
 
 
 def compute(sc: Any, tmp: Path, commands: CommandLog | None = None) -> dict[str, Any]:

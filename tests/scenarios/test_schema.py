@@ -75,10 +75,22 @@ def test_full_scenario_round_trip() -> None:
         ({**MINIMAL, "run": {"timeuot": 3}}, "run.timeuot: unknown key"),
         ({**MINIMAL, "goal": {"x": 1.0}}, "goal.y: required"),
         ({**MINIMAL, "lidar": {"dropout": 2.0}}, "lidar.dropout"),
-        ({**MINIMAL, "obstacles": [{"radius": 0.2, "x": 1, "y": 1}, {"radius": -1, "x": 1, "y": 1}]}, "obstacles[1].radius"),
-        ({**MINIMAL, "obstacles": [{"radius": 0.2, "path": [[1, 0, 0], [0, 1, 1]]}]}, "obstacles[0].path"),
+        (
+            {
+                **MINIMAL,
+                "obstacles": [{"radius": 0.2, "x": 1, "y": 1}, {"radius": -1, "x": 1, "y": 1}],
+            },
+            "obstacles[1].radius",
+        ),
+        (
+            {**MINIMAL, "obstacles": [{"radius": 0.2, "path": [[1, 0, 0], [0, 1, 1]]}]},
+            "obstacles[0].path",
+        ),
         ({**MINIMAL, "obstacles": [{"radius": 0.2}]}, "obstacles[0].x: required"),
-        ({**MINIMAL, "obstacles": [{"radius": 0.2, "x": 0, "y": 0, "oscillate": [1, 0, 0]}]}, "obstacles[0].oscillate"),
+        (
+            {**MINIMAL, "obstacles": [{"radius": 0.2, "x": 0, "y": 0, "oscillate": [1, 0, 0]}]},
+            "obstacles[0].oscillate",
+        ),
         ({**MINIMAL, "expect": {"must_stop": "yes"}}, "expect.must_stop"),
         ({**MINIMAL, "expect": {"reach_goal": True}}, "expect.reach_goal"),
         ({**MINIMAL, "config": {"follower": {"fit": "cubic"}}}, "config.follower.fit"),
@@ -105,7 +117,7 @@ def test_bad_toml_and_missing_file(tmp_path: Path) -> None:
 def test_missing_map_skips_naming_the_file(tmp_path: Path) -> None:
     p = tmp_path / "s.toml"
     p.write_text('name = "m"\n[world]\nmap = "no_such_map_xyz.yaml"\n')
-    with pytest.raises(ScenarioSkipped, match="no_such_map_xyz.yaml"):
+    with pytest.raises(ScenarioSkipped, match=r"no_such_map_xyz\.yaml"):
         build_world(load_scenario(p))
 
 
@@ -120,5 +132,11 @@ def test_every_shipped_scenario_is_valid() -> None:
             names.append(sc.name)
     seed = {load_scenario(f).name for f in suites["seed"]}
     assert len([n for n in seed if n.split("_")[0] in ("short", "long", "sharp", "shallow")]) == 48
-    assert {"person_standing", "person_dancing", "person_walking_in", "wall_head_on", "water_bottle"} <= seed
+    assert {
+        "person_standing",
+        "person_dancing",
+        "person_walking_in",
+        "wall_head_on",
+        "water_bottle",
+    } <= seed
     assert len(set(names)) == len(names) - len(suites["quick"])  # quick reuses seed names
