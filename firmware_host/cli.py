@@ -17,15 +17,30 @@ from firmware_host import __version__
 
 # name -> (module, one-line help). Order is the order in ``racecar --help``.
 COMMANDS: dict[str, tuple[str, str]] = {
-    "sim": ("firmware_host.sim_cli", "drive the simulated car with the real runtime (start here)"),
-    "run": ("firmware_host.run_cli", "drive the car (what the systemd unit starts)"),
-    "config": ("firmware_host.config_cli", "print the default config or check a config file"),
-    "simcar": ("firmware_host.simcar_cli", "run the simulated car alone, as its own process"),
-    "lidar": ("firmware_host.lidar_cli", "inspect and export Velodyne captures"),
-    "scenarios": ("firmware_host.scenarios_cli", "run the scenario suites: metrics and reports"),
-    "replay": ("firmware_host.replay_cli", "run the control stack offline on a recording or pcap"),
-    "soak": ("firmware_host.soak_cli", "soak the runtime against the simulated car (RSS, p99)"),
-    "bench": ("firmware_host.bench_cli", "benchmark this computer: latency, CPU, decode vs goals"),
+    "sim": (
+        "firmware_host.commands.sim",
+        "drive the simulated car with the real runtime (start here)",
+    ),
+    "run": ("firmware_host.commands.run", "drive the car (what the systemd unit starts)"),
+    "config": ("firmware_host.commands.config", "print the default config or check a config file"),
+    "simcar": ("firmware_host.commands.simcar", "run the simulated car alone, as its own process"),
+    "lidar": ("firmware_host.commands.lidar", "inspect and export Velodyne captures"),
+    "scenarios": (
+        "firmware_host.commands.scenarios",
+        "run the scenario suites: metrics and reports",
+    ),
+    "replay": (
+        "firmware_host.commands.replay",
+        "run the control stack offline on a recording or pcap",
+    ),
+    "soak": (
+        "firmware_host.commands.soak",
+        "soak the runtime against the simulated car (RSS, p99)",
+    ),
+    "bench": (
+        "firmware_host.commands.bench",
+        "benchmark this computer: latency, CPU, decode vs goals",
+    ),
 }
 
 

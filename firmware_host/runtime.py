@@ -55,7 +55,7 @@ from firmware_host.config import Config, to_toml
 from firmware_host.control_stack import FOLLOWER_SECTOR, SAFETY_SECTOR, ControlStack
 from firmware_host.logs import flush_logs
 from firmware_host.rate_loop import FixedRateLoop
-from firmware_host.recording import CONFIG_METADATA, Channels
+from firmware_host.recording.channels import CONFIG_METADATA, Channels
 from firmware_host.sdnotify import SdNotifier, watchdog_interval
 from firmware_host.stats import Histogram, RateMeter
 from firmware_host.teleop import TeleopStats, run_teleop

@@ -126,7 +126,7 @@ def array_summary_ms(
 
 def bench_config(out: Path, port: int, spec: LatencySpec, base: Config | None = None) -> Config:
     """The runtime's config for a bench run in ``out`` (the sim config, loopback devices)."""
-    from firmware_host.sim_cli import sim_config
+    from firmware_host.commands.sim import sim_config
 
     cfg = sim_config(base or default_sim_config(), out, port, None, None, None)
     return replace(
@@ -205,7 +205,7 @@ async def _drive(
     )
     recorder: Any = None
     if spec.recording:
-        from firmware_host.recording import Recorder
+        from firmware_host.recording.channels import Recorder
 
         recorder = Recorder.from_config(cfg.recording)
     runtime = Runtime(
@@ -289,7 +289,7 @@ def run_latency(
     spec: LatencySpec, workdir: Path, on_progress: Callable[[str], None] = print
 ) -> LatencyResult:
     """One latency run in ``workdir/spec.name``; see the module docstring."""
-    from firmware_host.sim_cli import free_udp_port
+    from firmware_host.commands.sim import free_udp_port
 
     out = workdir / spec.name
     out.mkdir(parents=True, exist_ok=True)

@@ -82,7 +82,7 @@ def run_cpu(return_mode: str, workdir: Path, warmup: float, window: float) -> Cp
     """Measure ``racecar run`` against ``racecar simcar``; ``return_mode`` single or dual."""
     import psutil
 
-    from firmware_host.sim_cli import free_udp_port
+    from firmware_host.commands.sim import free_udp_port
 
     res = CpuResult(return_mode)
     out = workdir / f"cpu-{return_mode}"

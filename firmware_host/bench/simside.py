@@ -24,11 +24,11 @@ import numpy as np
 
 def main(argv: list[str] | None = None) -> int:
     """Run the instrumented simulated car; exit 0 after writing the timing file."""
-    from firmware_host import simcar_cli
+    from firmware_host.commands import simcar as simcar_command
     from firmware_host.config import ConfigError, default_sim_config, load_config
 
     parser = argparse.ArgumentParser(prog="python -m firmware_host.bench.simside")
-    simcar_cli.add_arguments(parser)
+    simcar_command.add_arguments(parser)
     parser.add_argument("--timing", required=True, metavar="FILE", help="where the .npz goes")
     parser.add_argument("--log-level", default="warning")
     args = parser.parse_args(argv)
@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     from firmware_host.logs import configure_logging
 
     configure_logging(args.log_level, "json")
-    opts = simcar_cli.build_options(args, cfg)
+    opts = simcar_command.build_options(args, cfg)
     send_ts: list[int] = []
     send_t: list[float] = []
     cmd_t: list[float] = []

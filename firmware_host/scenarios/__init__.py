@@ -1,6 +1,6 @@
 """Scenario suites: TOML scenarios, the lockstep and HIL runners, metrics and reports.
 
-``racecar scenarios run`` (``firmware_host.scenarios_cli``) is the front door; the
+``racecar scenarios run`` (``firmware_host.commands.scenarios``) is the front door; the
 schema is documented in ``docs/scenarios.md`` and in :mod:`firmware_host.scenarios.schema`.
 """
 

@@ -32,12 +32,12 @@ from pathlib import Path
 import anyio
 
 from firmware_host.arbiter import NAVIGATION
+from firmware_host.commands.sim import free_udp_port
 from firmware_host.config import Config, replace, to_toml
 from firmware_host.metrics import read_truth
 from firmware_host.scenarios.record import CommandLog, Progress, RunRecord
 from firmware_host.scenarios.schema import Scenario, ScenarioError
 from firmware_host.scenarios.setup import run_limit
-from firmware_host.sim_cli import free_udp_port
 
 MONITOR_PERIOD = 0.02
 

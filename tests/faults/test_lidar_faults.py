@@ -12,7 +12,7 @@ from structlog.testing import capture_logs
 
 from control.messages import Drive, LaserScan
 from drivers.velodyne.models import DATA_PACKET_SIZE
-from firmware_host.soak_cli import rss_bytes
+from firmware_host.commands.soak import rss_bytes
 from tests.faults.harness import (
     LidarPlayer,
     corridor_packets,

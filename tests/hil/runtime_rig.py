@@ -31,9 +31,9 @@ from drivers.sim.lidar import SimLidarSender
 from drivers.sim.lidar_model import LidarFlaws, MountPose, VLP16Model
 from drivers.sim.vesc import SimVesc, SimVescPty
 from drivers.sim.world import load_world
+from firmware_host.commands.sim import free_udp_port, sim_config
 from firmware_host.config import Config, default_sim_config, replace
 from firmware_host.control_stack import conversion
-from firmware_host.sim_cli import free_udp_port, sim_config
 
 
 async def wait_for(pred: Callable[[], object], limit: float = 10.0, what: str = "") -> None:

@@ -31,11 +31,11 @@ from drivers.sim.obstacles import Obstacle
 from drivers.sim.raycast import RayCaster
 from drivers.sim.vehicle import VehicleParams
 from drivers.sim.world import Pose2D, World, load_world
+from firmware_host.commands.sim import free_udp_port, sim_config
 from firmware_host.config import Config, default_sim_config, replace
 from firmware_host.control_stack import conversion
 from firmware_host.metrics import ErrorStats, Truth, error_stats, read_truth, true_wall_distance
 from firmware_host.runtime import Runtime
-from firmware_host.sim_cli import free_udp_port, sim_config
 
 MOVING = 0.05  # m/s: the truth's speed above which the car counts as moving
 

@@ -35,9 +35,11 @@ from websockets.typing import Subprotocol
 from drivers.sim.car import SimCar, SimCarOptions
 from drivers.sim.lidar_model import MountPose
 from drivers.sim.world import load_world
+from firmware_host.commands.run import open_outputs
+from firmware_host.commands.sim import free_udp_port, sim_config
 from firmware_host.config import Config, config_from_dict, default_sim_config, replace, to_toml
 from firmware_host.control_stack import conversion
-from firmware_host.recording import (
+from firmware_host.recording.channels import (
     CONFIG_METADATA,
     PACKET_SCHEMA_NAME,
     TOPIC_CONE,
@@ -52,7 +54,7 @@ from firmware_host.recording import (
     TOPIC_TELEMETRY,
     TOPIC_WALL,
 )
-from firmware_host.recording_reader import (
+from firmware_host.recording.reader import (
     decode_packet,
     read_json,
     read_metadata,
@@ -60,15 +62,13 @@ from firmware_host.recording_reader import (
     recording_files,
     summarize_recording,
 )
-from firmware_host.replay import (
+from firmware_host.recording.replay import (
     ReplayResult,
     compare_outputs,
     outputs_from_messages,
     replay_steps,
 )
-from firmware_host.run_cli import open_outputs
 from firmware_host.runtime import Runtime
-from firmware_host.sim_cli import free_udp_port, sim_config
 
 if sys.version_info >= (3, 11):
     import tomllib

@@ -25,8 +25,7 @@ pytest.importorskip("mcap")
 from mcap.reader import SeekingReader, make_reader
 
 from control.messages import LaserScan
-from firmware_host.live_view import LiveView, parse_viz_address
-from firmware_host.recording import (
+from firmware_host.recording.channels import (
     PACKET_DESCRIPTOR,
     PACKET_SCHEMA_NAME,
     TOPIC_CONE,
@@ -45,7 +44,8 @@ from firmware_host.recording import (
     dumps_json,
     encode_packet,
 )
-from firmware_host.recording_reader import (
+from firmware_host.recording.live_view import LiveView, parse_viz_address
+from firmware_host.recording.reader import (
     decode_packet,
     read_json,
     read_recorded_outputs,
@@ -264,8 +264,8 @@ def test_rotation_by_size_keeps_every_packet_in_order(tmp_path: Path) -> None:
 
 
 def test_metadata_and_the_step_log_reach_every_rotated_file(tmp_path: Path) -> None:
-    from firmware_host.recording import CONFIG_METADATA, TOPIC_STEPS
-    from firmware_host.recording_reader import read_metadata
+    from firmware_host.recording.channels import CONFIG_METADATA, TOPIC_STEPS
+    from firmware_host.recording.reader import read_metadata
 
     rng = np.random.default_rng(3)
     with Recorder.open(tmp_path, max_file_mb=0.25, mono_now=T0) as r:
@@ -325,7 +325,7 @@ def test_exit_without_close_is_finished_by_atexit(tmp_path: Path) -> None:
     proc = _run_child(
         """
         import sys
-        from firmware_host.recording import Recorder
+        from firmware_host.recording.channels import Recorder
         r = Recorder.open(sys.argv[1], mono_now=0.0)
         for k in range(500):
             r.packet(k * 0.001, bytes([k % 256]) * 1206)
@@ -342,7 +342,7 @@ def test_killed_process_leaves_a_file_readable_up_to_its_last_chunk(tmp_path: Pa
     proc = _run_child(
         """
         import os, signal, sys, time
-        from firmware_host.recording import Recorder
+        from firmware_host.recording.channels import Recorder
         r = Recorder.open(sys.argv[1], mono_now=0.0, flush_interval=0.05)
         for k in range(2000):
             r.packet(k * 0.001, bytes([k % 256]) * 1206)
@@ -397,7 +397,7 @@ def test_without_the_viz_extra_the_error_names_it(tmp_path: Path) -> None:
         """
         import sys
         sys.modules["foxglove"] = None  # as if foxglove-sdk were not installed
-        import firmware_host.recording as rec, firmware_host.live_view, firmware_host.recording_reader
+        import firmware_host.recording.channels as rec, firmware_host.recording.live_view, firmware_host.recording.reader
         try:
             rec.Recorder.open(sys.argv[1])
         except rec.VizUnavailableError as exc:

@@ -14,7 +14,7 @@ import structlog
 from drivers.velodyne.pcap import read_pcap
 from firmware_host.cli import main
 from firmware_host.config import Config, replace, to_toml
-from firmware_host.replay import (
+from firmware_host.recording.replay import (
     GateChange,
     ReplayError,
     ReplayOutput,
@@ -190,7 +190,7 @@ def test_record_flag_and_config_choose_the_directory(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     pytest.importorskip("foxglove")
-    from firmware_host.run_cli import open_outputs
+    from firmware_host.commands.run import open_outputs
 
     monkeypatch.chdir(tmp_path)
     none = open_outputs(Config(), None, None)
@@ -218,7 +218,7 @@ def test_record_flag_and_config_choose_the_directory(
 
 def test_viz_alone_streams_its_own_channels() -> None:
     pytest.importorskip("foxglove")
-    from firmware_host.run_cli import open_outputs
+    from firmware_host.commands.run import open_outputs
 
     out = open_outputs(Config(), None, "127.0.0.1:0")
     try:

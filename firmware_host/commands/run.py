@@ -24,8 +24,8 @@ from typing import TYPE_CHECKING
 from firmware_host.config import Config, ConfigError, load_config, replace
 
 if TYPE_CHECKING:
-    from firmware_host.live_view import LiveView
-    from firmware_host.recording import Channels, Recorder
+    from firmware_host.recording.channels import Channels, Recorder
+    from firmware_host.recording.live_view import LiveView
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -106,8 +106,8 @@ def open_outputs(
     When both run, the live view streams the recorder's channels. Raises
     :class:`OutputError`.
     """
-    from firmware_host.live_view import LiveView, parse_viz_address
-    from firmware_host.recording import Recorder, VizUnavailableError
+    from firmware_host.recording.channels import Recorder, VizUnavailableError
+    from firmware_host.recording.live_view import LiveView, parse_viz_address
 
     address: tuple[str, int] | None = None
     if viz is not None:

@@ -6,7 +6,7 @@ so only the car itself can connect; reach it from a laptop through an SSH tunnel
 protocol has no authentication). Open Foxglove, "Open connection", "Foxglove WebSocket",
 ``ws://localhost:8765``, and load ``docs/foxglove/racecar-layout.json``.
 
-The server is a second sink on the same :class:`firmware_host.recording.Channels` as the
+The server is a second sink on the same :class:`firmware_host.recording.channels.Channels` as the
 recorder, so the channel list is defined once: pass the recorder as ``channels`` when
 both run. It sends only the channels a client subscribed to, and a message nobody
 records or watches is never built.
@@ -19,7 +19,7 @@ from typing import Any
 
 import structlog
 
-from firmware_host.recording import Channels, import_foxglove
+from firmware_host.recording.channels import Channels, import_foxglove
 
 log = structlog.get_logger(__name__)
 
@@ -66,11 +66,11 @@ def parse_viz_address(text: str | None) -> tuple[str, int]:
 class LiveView:
     """A running Foxglove WebSocket server on ``host:port`` (``port=0``: any free port).
 
-    ``channels``: the :class:`~firmware_host.recording.Channels` (or
-    :class:`~firmware_host.recording.Recorder`) to stream; a new one without the raw
+    ``channels``: the :class:`~firmware_host.recording.channels.Channels` (or
+    :class:`~firmware_host.recording.channels.Recorder`) to stream; a new one without the raw
     packet channel when omitted. The server starts in the constructor; ``close()`` stops
     it (idempotent, also on ``with`` exit). Raises
-    :class:`~firmware_host.recording.VizUnavailableError` without the ``viz`` extra.
+    :class:`~firmware_host.recording.channels.VizUnavailableError` without the ``viz`` extra.
     """
 
     def __init__(

@@ -129,7 +129,7 @@ def _mb(n: int) -> float:
 
 def run(args: argparse.Namespace) -> int:
     """Run the soak; print the table and the verdict."""
-    from firmware_host.sim_cli import free_udp_port, sim_config
+    from firmware_host.commands.sim import free_udp_port, sim_config
 
     if not args.minutes > 0:
         print("racecar soak: --minutes must be > 0", file=sys.stderr)
@@ -152,8 +152,8 @@ def run(args: argparse.Namespace) -> int:
 
     import anyio
 
+    from firmware_host.commands.sim import simcar_command
     from firmware_host.logs import configure_logging
-    from firmware_host.sim_cli import simcar_command
 
     print(
         f"racecar soak: {args.minutes:g} min on {args.world} at the full packet rate; "

@@ -61,15 +61,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _load(path: str | None) -> Config | None:
-    from firmware_host.run_cli import load_or_report
+    from firmware_host.commands.run import load_or_report
 
     return load_or_report(path) if path is not None else None
 
 
 def _recorded_config(path: Path) -> Config | None:
     from firmware_host.config import ConfigError, config_from_dict
-    from firmware_host.recording import CONFIG_METADATA
-    from firmware_host.recording_reader import read_metadata
+    from firmware_host.recording.channels import CONFIG_METADATA
+    from firmware_host.recording.reader import read_metadata
 
     records = read_metadata(path, CONFIG_METADATA)
     if not records or "toml" not in records[0]:
@@ -82,9 +82,14 @@ def _recorded_config(path: Path) -> Config | None:
 
 def replay_recording(path: Path, cfg: Config | None, clock: bool) -> dict[str, Any]:
     """Replay one recording; the result, the recorded outputs and what was used."""
-    from firmware_host import replay as rp
-    from firmware_host.recording import TOPIC_JOYSTICK, TOPIC_OUTPUT, TOPIC_STEPS, TOPIC_TELEMETRY
-    from firmware_host.recording_reader import (
+    from firmware_host.recording import replay as rp
+    from firmware_host.recording.channels import (
+        TOPIC_JOYSTICK,
+        TOPIC_OUTPUT,
+        TOPIC_STEPS,
+        TOPIC_TELEMETRY,
+    )
+    from firmware_host.recording.reader import (
         read_json,
         read_recorded_packets,
         read_recorded_packets_with_seq,
@@ -148,7 +153,7 @@ def replay_recording(path: Path, cfg: Config | None, clock: bool) -> dict[str, A
 def replay_pcap(path: Path, cfg: Config | None) -> dict[str, Any]:
     """Replay a Velodyne capture: its UDP packets on ``lidar.port``, capture times."""
     from drivers.velodyne.pcap import PcapStats, read_pcap
-    from firmware_host import replay as rp
+    from firmware_host.recording import replay as rp
 
     cfg = cfg if cfg is not None else Config()
     port = cfg.lidar.port
@@ -208,7 +213,7 @@ def _print(path: Path, got: dict[str, Any]) -> None:
 
 
 def _write(out: Path, got: dict[str, Any]) -> list[Path]:
-    from firmware_host.replay import write_plots
+    from firmware_host.recording.replay import write_plots
 
     result = got["result"]
     out.mkdir(parents=True, exist_ok=True)

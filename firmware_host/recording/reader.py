@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, NamedTuple
 
-from firmware_host.recording import (
+from firmware_host.recording.channels import (
     PACKET_SCHEMA_NAME,
     RECORDING_METADATA,
     TOPIC_OUTPUT,

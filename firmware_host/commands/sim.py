@@ -26,8 +26,8 @@ import sys
 from pathlib import Path
 from typing import Any, TextIO
 
+from firmware_host.commands.run import OutputError, RunOutputs, add_output_arguments, open_outputs
 from firmware_host.config import Config, default_sim_config, load_config, replace
-from firmware_host.run_cli import OutputError, RunOutputs, add_output_arguments, open_outputs
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -4,7 +4,7 @@ One :class:`Channels` object owns a ``foxglove.Context`` and every channel on it
 methods (``packet``, ``scan``, ``wall``, ``safety``, ``command``, ``output``,
 ``telemetry``, ``joystick``, ``health``) are what the runtime calls from its hot path.
 Sinks attach to the context: a :class:`Recorder` (which *is* a ``Channels``) adds an MCAP
-file, and :class:`firmware_host.live_view.LiveView` adds Foxglove's WebSocket server. A
+file, and :class:`firmware_host.recording.live_view.LiveView` adds Foxglove's WebSocket server. A
 message is built only when some sink wants its channel, so a channel nobody records or
 watches costs one ``has_sinks()`` call.
 
