@@ -11,6 +11,8 @@ from __future__ import annotations
 import contextlib
 import logging
 import sys
+from collections.abc import Iterator
+from pathlib import Path
 from typing import Any, TextIO
 
 import structlog
@@ -60,3 +62,19 @@ def flush_logs() -> None:
     for s in (sys.stdout, sys.stderr):
         with contextlib.suppress(OSError, ValueError):
             s.flush()
+
+
+@contextlib.contextmanager
+def logging_to(path: str | Path, level: str = "info") -> Iterator[TextIO]:
+    """JSON log lines to the file ``path`` while the block runs.
+
+    Afterwards structlog is reset to its defaults, so nothing logged later (a
+    summary, another run in the same process) writes to the closed file.
+    """
+    with open(path, "w", encoding="utf-8") as f:
+        configure_logging(level, "json", stream=f)
+        try:
+            yield f
+        finally:
+            f.flush()
+            structlog.reset_defaults()

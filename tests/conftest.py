@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+import structlog
 
 REPO = Path(__file__).resolve().parents[1]
 TEST_DATA = REPO / "tests" / "data"
@@ -24,3 +26,11 @@ def find_data(relative: str) -> Path:
         if p.exists():
             return p
     pytest.skip(f"test data {relative} not found in {TEST_DATA} or {SHARED_DATA}")
+
+
+@pytest.fixture(autouse=True)
+def _fresh_logging() -> Iterator[None]:
+    # A test that points structlog at a file (an in-process `racecar sim`, say)
+    # must not leave later tests logging into that file once it is closed.
+    yield
+    structlog.reset_defaults()

@@ -122,6 +122,8 @@ def _hist_or_null(h: dict[str, Any] | None, error: str | None) -> tuple[Any, str
 
 def run(args: argparse.Namespace) -> int:
     """Run every benchmark, print the table, write the JSON; exit 0 (1 if a part failed)."""
+    import structlog
+
     from firmware_host.bench import decode, latency, process, report, vesc
     from firmware_host.logs import configure_logging
 
@@ -317,4 +319,5 @@ def run(args: argparse.Namespace) -> int:
         report.write_json(out, Path(args.json))
         say(f"figures written to {args.json}")
     log_file.close()
+    structlog.reset_defaults()  # nothing may log to the closed file
     return 1 if failed else 0

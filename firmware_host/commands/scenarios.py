@@ -110,14 +110,13 @@ def run(args: argparse.Namespace) -> int:
     stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
     out = Path(args.out or f"runs/scenarios-{stamp}")
     out.mkdir(parents=True, exist_ok=True)
-    from firmware_host.logs import configure_logging
+    from firmware_host.logs import logging_to
     from firmware_host.scenarios.report import ReportError, write_outputs
     from firmware_host.scenarios.runner import run_scenarios
 
     print(f"racecar scenarios: {len(files)} scenarios, mode {args.mode}, output in {out}")
-    with (out / "scenarios.jsonl").open("w") as log_file:
-        # The runtime's and the simulator's logs go to a file; the terminal shows progress.
-        configure_logging(args.log_level or "info", "json", stream=log_file)
+    # The runtime's and the simulator's logs go to a file; the terminal shows progress.
+    with logging_to(out / "scenarios.jsonl", args.log_level or "info"):
         try:
             results = run_scenarios(
                 files,

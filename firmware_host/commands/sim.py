@@ -170,15 +170,17 @@ def run(args: argparse.Namespace) -> int:
     config_path.write_text(to_toml(cfg))
     import anyio
 
-    from firmware_host.logs import configure_logging
+    from firmware_host.logs import logging_to
 
     print(
         f"racecar sim: world {args.world}, follow the {cfg.follower.side} wall at "
         f"{cfg.follower.distance:g} m, {cfg.follower.speed:g} m/s, for {args.duration:g} s"
     )
     print(f"  logs: {out}")
-    with (out / "runtime.jsonl").open("w") as log_file, (out / "simcar.jsonl").open("w") as car_out:
-        configure_logging(args.log_level or cfg.logging.level, "json", stream=log_file)
+    with (
+        logging_to(out / "runtime.jsonl", args.log_level or cfg.logging.level),
+        (out / "simcar.jsonl").open("w") as car_out,
+    ):
         try:
             outputs = open_outputs(cfg, args.record, args.viz, default_dir=str(out))
         except OutputError as exc:

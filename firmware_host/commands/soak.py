@@ -153,7 +153,7 @@ def run(args: argparse.Namespace) -> int:
     import anyio
 
     from firmware_host.commands.sim import simcar_command
-    from firmware_host.logs import configure_logging
+    from firmware_host.logs import logging_to
 
     print(
         f"racecar soak: {args.minutes:g} min on {args.world} at the full packet rate; "
@@ -161,8 +161,10 @@ def run(args: argparse.Namespace) -> int:
     )
     print(f"  logs: {out}")
     car_args = argparse.Namespace(world=args.world, script="0.5 hold RB", seed=args.seed)
-    with (out / "runtime.jsonl").open("w") as log_file, (out / "simcar.jsonl").open("w") as car_out:
-        configure_logging(args.log_level or "info", "json", stream=log_file)
+    with (
+        logging_to(out / "runtime.jsonl", args.log_level or "info"),
+        (out / "simcar.jsonl").open("w") as car_out,
+    ):
         car = subprocess.Popen(
             simcar_command(car_args, out, port, config_path, duration + 30.0),
             stdout=car_out,

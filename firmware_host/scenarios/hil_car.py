@@ -26,7 +26,7 @@ from drivers.sim.car import SimCar, SimCarOptions
 from drivers.sim.vesc import SimVesc
 from firmware_host.config import load_config
 from firmware_host.control_stack import conversion
-from firmware_host.logs import configure_logging
+from firmware_host.logs import logging_to
 from firmware_host.scenarios.record import CommandLog
 from firmware_host.scenarios.schema import load_scenario
 from firmware_host.scenarios.setup import (
@@ -123,8 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--vesc", required=True)
     p.add_argument("--joystick", required=True)
     args = p.parse_args(argv)
-    with (Path(args.out) / "simcar.jsonl").open("w") as log_file:
-        configure_logging("info", "json", stream=log_file)
+    with logging_to(Path(args.out) / "simcar.jsonl"):
         anyio.run(run_car, args)
     return 0
 
