@@ -30,11 +30,33 @@ Methods:
   sample. Accuracy is a fraction of a cell; a grazing ray may clip the corner of a cell
   by up to half a cell.
 
+Fans (:meth:`RayCaster.cast_fans`): N horizontal directions × R elevations from one
+origin, the shape of a spinning LIDAR's firing sequences (the VLP-16's 16 lasers fire
+2.304 µs apart, 0.124° from first to last at 600 RPM; ``drivers.sim.lidar_model`` casts
+a sequence at its mean azimuth). When the sensor is within the walls' height
+(``0 <= z <= H``, which makes every window start at the sensor), the walls need only
+one 2-D cast per direction, because every wall has the same height:
+
+- vector walls: the nearest segment crossing at horizontal distance ``t_w`` (any
+  ``t >= 0`` up to the longest window). A ray whose window ends before ``t_w`` (it
+  has passed over the wall, or hit the floor) cannot hit any farther wall either, as
+  its window is one interval starting at 0; so ring j hits the wall iff
+  ``t_w <= hi_j`` - exactly the general path's answer;
+- grids: one sphere trace per direction to the longest window. Its samples do not
+  depend on where the window ends, so ring j's answer is the trace's hit iff the
+  trace's first occupied sample is ``<=`` ring j's window end (the general path's
+  stopping test), with the same bisection;
+- the floor is per elevation, and obstacles (few) are intersected exactly per ray
+  from the 2-D circle crossings and each elevation's window on each obstacle.
+
+So a fan costs N 2-D rays plus O(N·R·(1 + obstacles)) elementwise work instead of
+N·R full rays; its results equal :meth:`cast` of the same rays (a property test checks
+this to 1e-9 m). A sensor above the walls falls back to :meth:`cast`.
+
 Cost: one call does all its rays at once, so per-call overhead is a few dozen numpy
-operations (tens of microseconds). The simulated VLP-16 calls :meth:`RayCaster.cast`
-once per packet (384 rays at the packet's pose and obstacle positions), which keeps
-moving obstacles and the car's motion exact to the packet (1.3 ms) instead of to the
-rotation (100 ms); see ``drivers.sim.lidar_model``.
+operations (tens of microseconds). The simulated VLP-16 casts the fans of one packet
+(24 sequences × 16 lasers) or of a group of packets per call, at the packet's (group's)
+pose and obstacle positions; see ``drivers.sim.lidar_model``.
 """
 
 from __future__ import annotations
@@ -112,6 +134,10 @@ class RayCaster:
         self._ex = np.ascontiguousarray(seg[:, 2] - seg[:, 0])
         self._ey = np.ascontiguousarray(seg[:, 3] - seg[:, 1])
         self._grid = world.grid
+        self._fan_key: tuple[float, bytes] | None = None
+        self._fan_cache: (
+            tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray] | None
+        ) = None
         self._dist_flat: npt.NDArray[np.float32] | None = None
         if world.grid is not None and bool(world.grid.occupied.any()):
             from scipy.ndimage import distance_transform_edt  # the sim extra
@@ -152,7 +178,7 @@ class RayCaster:
         lo, hi = ray_windows(oz, tan_phi, self.world.wall_height)
         hi = np.minimum(hi, t_max)
         # The floor, for the downward rays (hi already stops at it when it is nearer).
-        with np.errstate(divide="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore"):  # 0/0 for a level ray at z = 0
             floor_t = np.where(tan_phi < 0.0, oz / -tan_phi, np.inf)
         best = np.where(floor_t <= t_max, floor_t, np.inf)
 
@@ -169,6 +195,82 @@ class RayCaster:
     ) -> FloatArray:
         """Ranges of level rays (elevation 0) from ``origin`` (x, y, z)."""
         return self.cast(origin, yaw, 0.0, t)
+
+    def cast_fans(
+        self,
+        origin: Sequence[float],
+        yaw: ArrayLike,
+        elevation: ArrayLike,
+        t: float = 0.0,
+        *,
+        obstacles: bool = True,
+    ) -> FloatArray:
+        """3-D ranges (N, R) of N vertical fans of rays from ``origin`` (x, y, z).
+
+        Ray ``(i, j)`` has horizontal direction ``yaw[i]`` (rad, world frame) and
+        elevation ``elevation[j]`` (rad, up positive); ``inf`` where nothing is hit.
+        The result equals ``cast(origin, repeat(yaw, R), tile(elevation, N), t)``
+        reshaped to (N, R), but the walls cost one 2-D ray per fan (see the module
+        docstring). ``t`` (s) is the sim time of the obstacles' positions.
+        """
+        ox, oy, oz = (float(v) for v in origin)
+        if oz < 0.0:
+            raise ValueError(f"sensor height must be >= 0 m (the floor), got {oz}")
+        yaw_a = np.asarray(yaw, dtype=np.float64).ravel()
+        elev = np.asarray(elevation, dtype=np.float64).ravel()
+        n, r = yaw_a.size, elev.size
+        rings = self._fan_rings(oz, elev)
+        if rings is None:
+            # The sensor is above the walls: a window may start beyond a nearer wall,
+            # so the nearest 2-D crossing does not decide; take the general path.
+            ranges = self.cast(
+                origin, np.repeat(yaw_a, r), np.tile(elev, n), t, obstacles=obstacles
+            )
+            return ranges.reshape(n, r)
+        tan_phi, cos_phi, t_max, hi, floor_hit = rings
+        best = np.broadcast_to(floor_hit, (n, r))
+        ux = np.cos(yaw_a)
+        uy = np.sin(yaw_a)
+        zero = np.zeros(n)
+        if self._px.size:
+            # Nearest crossing within the longest window; ring j sees it iff within its own.
+            reach = float(np.max(hi, initial=0.0))
+            t_w = self._segment_hits(ox, oy, yaw_a, ux, uy, zero, np.full(n, reach))
+            best = np.minimum(best, np.where(t_w[:, None] <= hi[None, :], t_w[:, None], np.inf))
+        if self._dist_flat is not None:
+            end = np.minimum(hi[None, :], best)  # each ray's window end, as cast() passes it
+            reach = float(np.max(end, initial=0.0))
+            sample, value = self._grid_trace(ox, oy, ux, uy, zero, np.full(n, reach))
+            grid_t = np.where(sample[:, None] <= end, value[:, None], np.inf)
+            best = np.minimum(best, grid_t)
+        if obstacles and self.world.obstacles:
+            best = np.minimum(best, self._obstacle_fan_hits(ox, oy, oz, ux, uy, tan_phi, t_max, t))
+        out: FloatArray = best / cos_phi[None, :]
+        return out
+
+    def _fan_rings(
+        self, oz: float, elev: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray] | None:
+        """Per elevation: tan, cos, the horizontal max range, the wall window's end and
+        the floor hit (``inf``: none), as :meth:`cast` computes them; ``None`` when a
+        window does not start at the sensor. Cached for the last (height, elevations):
+        a spinning sensor asks for the same ones every time."""
+        key = (oz, elev.tobytes())
+        if self._fan_key == key:
+            return self._fan_cache
+        tan_phi = np.tan(elev)
+        cos_phi = np.cos(elev)
+        t_max = self.max_range * cos_phi
+        lo, hi = ray_windows(oz, tan_phi, self.world.wall_height)
+        out: tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray] | None = None
+        if np.all(lo == 0.0):
+            with np.errstate(divide="ignore", invalid="ignore"):
+                floor_t = np.where(tan_phi < 0.0, oz / -tan_phi, np.inf)
+            floor_hit = np.where(floor_t <= t_max, floor_t, np.inf)
+            out = (tan_phi, cos_phi, t_max, np.minimum(hi, t_max), floor_hit)
+        self._fan_key = key
+        self._fan_cache = out
+        return out
 
     # ------------------------------------------------------------------ vector walls
 
@@ -204,16 +306,18 @@ class RayCaster:
         ex = self._ex[segs]
         ey = self._ey[segs]
         # Ray o + t·u, segment p + s·e: t = (q × e) / (u × e), s = (q × u) / (u × e).
-        denom = ux[:, None] * ey[None, :] - uy[:, None] * ex[None, :]
-        num_t = qx * ey - qy * ex
-        num_s = qx[None, :] * uy[:, None] - qy[None, :] * ux[:, None]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            tt = num_t[None, :] / denom
-            ss = num_s / denom
-        ok = (ss >= 0.0) & (ss <= 1.0) & (tt >= lo[:, None]) & (tt <= hi[:, None])
-        if ok.shape[1] == 0:
+        # Layout (segments, rays), reduced over the leading axis: numpy reduces a short
+        # trailing axis row by row, which costs more than the arithmetic here.
+        if qx.size == 0:
             return np.full(ux.shape, np.inf)
-        out: FloatArray = np.where(ok, tt, np.inf).min(axis=1)
+        denom = ux[None, :] * ey[:, None] - uy[None, :] * ex[:, None]
+        num_t = qx * ey - qy * ex
+        num_s = qx[:, None] * uy[None, :] - qy[:, None] * ux[None, :]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tt = num_t[:, None] / denom
+            ss = num_s / denom
+        ok = (ss >= 0.0) & (ss <= 1.0) & (tt >= lo[None, :]) & (tt <= hi[None, :])
+        out: FloatArray = np.where(ok, tt, np.inf).min(axis=0)
         return out
 
     def _segment_culled(
@@ -282,6 +386,23 @@ class RayCaster:
         hi: FloatArray,
     ) -> FloatArray:
         """Sphere tracing on the distance transform, within each ray's window."""
+        return self._grid_trace(ox, oy, ux, uy, lo, hi)[1]
+
+    def _grid_trace(
+        self,
+        ox: float,
+        oy: float,
+        ux: FloatArray,
+        uy: FloatArray,
+        lo: FloatArray,
+        hi: FloatArray,
+    ) -> tuple[FloatArray, FloatArray]:
+        """Sphere tracing: (the first occupied sample, the refined hit), ``inf`` if none.
+
+        The samples of a ray depend only on its start (``lo``, the grid entry), not on
+        its window end: a shorter window ending at ``e`` has the same hit iff the first
+        occupied sample is ``<= e`` (what :meth:`cast_fans` relies on).
+        """
         grid = self._grid
         dist = self._dist_flat
         assert grid is not None and dist is not None
@@ -331,8 +452,9 @@ class RayCaster:
             work[1] = tt
             tt += step
             work = work[:, (tt <= work[4]) & ~hit]
+        sample = np.full(ux.shape, np.inf)
         if not hit_rows:
-            return out
+            return sample, out
         found = np.concatenate(hit_rows, axis=1)
         hits = found[5].astype(np.intp)
         # Bisect between the last free sample and the first occupied one.
@@ -348,7 +470,8 @@ class RayCaster:
             b = np.where(occ, mid, b)
             a = np.where(occ, a, mid)
         out[hits] = np.where(first, found[0], b)
-        return out
+        sample[hits] = found[0]
+        return sample, out
 
     # ------------------------------------------------------------------ obstacles
 
@@ -379,4 +502,38 @@ class RayCaster:
         cand = np.maximum(t_in, lo)
         ok = (disc >= 0.0) & (cq[None, :] > 0.0) & (t_out > 0.0) & (cand <= np.minimum(t_out, hi))
         out: FloatArray = np.where(ok, cand, np.inf).min(axis=1)
+        return out
+
+    def _obstacle_fan_hits(
+        self,
+        ox: float,
+        oy: float,
+        oz: float,
+        ux: FloatArray,
+        uy: FloatArray,
+        tan_phi: FloatArray,
+        t_max: FloatArray,
+        t: float,
+    ) -> FloatArray:
+        """:meth:`_obstacle_hits` for fans: (N, R), from (N, K) crossings and (R, K) windows."""
+        centres, radii, heights = obstacle_arrays(self.world.obstacles, t)
+        qx = ox - centres[:, 0]
+        qy = oy - centres[:, 1]
+        cq = qx * qx + qy * qy - radii * radii
+        b = ux[:, None] * qx[None, :] + uy[:, None] * qy[None, :]
+        disc = b * b - cq[None, :]
+        with np.errstate(invalid="ignore"):
+            root = np.sqrt(np.maximum(disc, 0.0))
+        t_in = -b - root
+        t_out = -b + root
+        lo, hi = ray_windows(oz, tan_phi[None, :], heights[:, None])  # (K, R)
+        hi = np.minimum(hi, t_max[None, :])
+        # (K, N, R), reduced over the leading axis: numpy's reductions over a short
+        # trailing axis cost far more than elementwise minima of whole planes.
+        t_in_k = t_in.T[:, :, None]
+        t_out_k = t_out.T[:, :, None]
+        cand = np.maximum(t_in_k, lo[:, None, :])
+        crosses = ((disc >= 0.0) & (cq[None, :] > 0.0) & (t_out > 0.0)).T  # (K, N)
+        ok = crosses[:, :, None] & (cand <= np.minimum(t_out_k, hi[:, None, :]))
+        out: FloatArray = np.where(ok, cand, np.inf).min(axis=0)
         return out

@@ -17,20 +17,20 @@ simulated VESC, its reply decoded by the driver's protocol into ``Telemetry``. T
 simulated joystick opens the navigation gate at ``run.enable_at`` (the HIL script is
 ``"<enable_at> hold RB"``).
 
-Shortcuts, measured and chosen to reach >= 20x real time on a 2-core machine (casting
-all 384 records of every packet costs ~135 us, the whole budget for a packet is ~65 us):
+Shortcuts, measured and chosen to reach >= 20x real time on a 2-core machine (the
+whole budget for a packet is ~65 us):
 
-- **Only the rings the scan can use are cast.** In ``ring`` mode (the scenario default,
-  see ``firmware_host.scenarios.setup``) that is the one ring the projector keeps; in
-  ``band`` mode the rings whose beams can be inside ``[z_min, z_max]`` somewhere between
-  ``range_min`` and ``range_max``. The other records are "no return", which the
-  projector would have dropped anyway, so the scans are the same.
+- **All 16 rings are cast**, as the real sensor and HIL do, so both scan modes
+  (``ring``, ``band``) see what the car sees. The simulated VLP-16 casts each firing
+  sequence as one fan (one 2-D ray per sequence for the walls, see
+  ``drivers.sim.raycast``), which makes the 16 rings cost little more than one.
 - **Packets are made in groups:** :data:`PACKETS_PER_CAST` (16 packets, 21 ms) per
-  ray-cast call, at the car's pose predicted (arc extrapolation of its state) for the
-  group's mid time and the obstacles there (the edge packets are up to 10.6 ms off: 1 cm
-  at 1 m/s); each record keeps its own azimuth at its own firing time. The flaws are
-  ``next_packet``'s, drawn a group at a time (same distributions; the random streams
-  differ from HIL's). :data:`PACKETS_PER_STEP` (32) packets go to the assembler per call.
+  ray-cast call (``VLP16Model.next_packets``), at the car's pose predicted (arc
+  extrapolation of its state) for the group's mid time and the obstacles there (the
+  edge packets are up to 10.6 ms off: 1 cm at 1 m/s); each firing sequence keeps its own
+  azimuth at its own time. The flaws are ``next_packet``'s, drawn a group at a time
+  (same distributions; the random streams differ from HIL's). :data:`PACKETS_PER_STEP`
+  (32) packets go to the assembler per call.
 - **Event order is exact:** the assembler returns each scan with the arrival time of
   its last packet, and the loop then runs, in time order, the scans (at that time),
   the output ticks, the telemetry polls, the truth samples and the dead-man press,
@@ -41,8 +41,13 @@ all 384 records of every packet costs ~135 us, the whole budget for a packet is 
   50 Hz (HIL: 100 Hz). The GET_VALUES round trip is done when the safety step reads
   the telemetry, with the motion the VESC had at the poll's time.
 
-Measured (``racecar scenarios run quick seed/long_right_v1_d1.toml``, machine load ~1):
-22-27x real time on the vector worlds; ~11x on the building_31 occupancy grid.
+Measured (``racecar scenarios run quick`` and ``seed/long_right_v1_d1.toml``, band mode,
+2 cores shared with other jobs): 19-24x sim time per CPU second (the wall-clock ratio
+equals it when the run gets a core to itself: 20-22x at load ~1, half that at load 4);
+before the fan casting, band mode ran at 5-10x per CPU second and ring mode (one ring
+cast) at ~18x. The sensor model is now ~30% of a run; the rest is the assembler, the
+codec, the vehicle and the control code. The building_31 occupancy grid: ~8x (the
+sphere tracing's iterations, not the ray count, dominate there).
 """
 
 from __future__ import annotations
@@ -50,8 +55,6 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -59,13 +62,12 @@ import numpy.typing as npt
 import structlog
 
 from control.messages import LaserScan
-from drivers.sim.lidar_model import HOUR_US, LidarFlaws, MountPose, VLP16Model
+from drivers.sim.lidar_model import PacketBatch, VLP16Model
 from drivers.sim.raycast import RayCaster
 from drivers.sim.truth import TruthWriter
 from drivers.sim.vehicle import Vehicle, command_from_vesc
 from drivers.sim.vesc import SimVesc
 from drivers.velodyne.codec import encode_packets
-from drivers.velodyne.models import BLOCKS_PER_PACKET, RECORDS_PER_BLOCK
 from drivers.vesc import protocol
 from drivers.vesc.ackermann import VescCommand
 from drivers.vesc.protocol import CommPacketId, Unframer
@@ -93,166 +95,6 @@ PACKETS_PER_STEP = 32  # packets fed to the assembler per step (42.5 ms)
 PACKETS_PER_CAST = 16  # packets per ray-cast call (21.2 ms), at one predicted pose
 VEHICLE_DT = 0.01
 _GET_VALUES_FRAME = protocol.frame(protocol.encode_get_values())
-
-
-def usable_rings(cfg: Config, elevations_rad: Sequence[float], horizontal_ring: int) -> list[int]:
-    """The rings whose records can end up in the runtime's 2-D scan (see the module doc)."""
-    c = cfg.lidar
-    if c.scan_mode == "ring":
-        return [horizontal_ring]
-    if c.mount_roll_deg != 0.0 or c.mount_pitch_deg != 0.0:
-        return list(range(len(elevations_rad)))  # tilted: any ring may cross the band
-    out = []
-    for ring, el in enumerate(elevations_rad):
-        # Height at horizontal distance t: mount_z + t*tan(el); in band for some t in
-        # [range_min*cos(el), range_max*cos(el)] (robot-frame range ~ horizontal range).
-        t_lo, t_hi = c.range_min * math.cos(el), c.range_max * math.cos(el)
-        z_a = c.mount_z + t_lo * math.tan(el)
-        z_b = c.mount_z + t_hi * math.tan(el)
-        if max(z_a, z_b) >= c.z_min and min(z_a, z_b) <= c.z_max:
-            out.append(ring)
-    return out
-
-
-class GroupedLidar(VLP16Model):
-    """The VLP-16 model, producing a group of packets per ray-cast call, casting only ``rings``.
-
-    :meth:`packets` is ``next_packet`` vectorised over ``count`` packets: per packet, in
-    the model's order, the send time (jitter, bursts, via the model's own ``_send_time``)
-    and the loss draw; then one cast of the selected records of every kept packet at one
-    pose and obstacle time, the range noise and the dropouts (drawn for the cast records:
-    the others are no return). Counters (``sent``, ``lost``) and timestamps as the model's.
-    """
-
-    def __init__(
-        self,
-        caster: RayCaster,
-        *,
-        mount: MountPose,
-        flaws: LidarFlaws,
-        seed: int,
-        rings: Sequence[int],
-    ) -> None:
-        super().__init__(caster, mount=mount, flaws=flaws, seed=seed)
-        spec = self.spec
-        slot_t = np.asarray(spec.slot_time_s[0], dtype=np.float64)
-        self._sel = np.flatnonzero(np.isin(spec.slot_ring, list(rings)))
-        self._sel_t = slot_t[self._sel]
-        self._sel_el = np.asarray(spec.slot_elevation, dtype=np.float64)[self._sel]
-        self._first_t = slot_t[::RECORDS_PER_BLOCK].copy()  # each block's first firing
-
-    def _send_times(self, first: int, count: int) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
-        """Send times (jitter, bursts; monotonic) and the loss mask of ``count`` packets.
-
-        The model's ``_send_time`` and loss draw, with the uniform and normal draws taken
-        for the whole group at once (same distributions, a different random stream).
-        """
-        f = self.flaws
-        rng = self.rng
-        u_burst = rng.random(count) if f.burst_probability > 0.0 else np.ones(count)
-        delay = np.abs(rng.normal(0.0, f.jitter, count)) if f.jitter > 0.0 else np.zeros(count)
-        lost = (
-            rng.random(count) < f.loss_probability
-            if f.loss_probability > 0.0
-            else np.zeros(count, dtype=np.bool_)
-        )
-        nominal = self.t0 + (np.arange(first, first + count) + 1) * self.period
-        out = np.empty(count)
-        last = self._last_send
-        for k in range(count):
-            if self._burst_left == 0 and u_burst[k] < f.burst_probability:
-                lo, hi = f.burst_packets
-                n = int(rng.integers(lo, hi + 1))
-                self._burst_left = n
-                self._burst_release = self.nominal_send_time(first + k + n - 1)
-            t_send = nominal[k] + delay[k]
-            if self._burst_left > 0:
-                self._burst_left -= 1
-                t_send = max(t_send, self._burst_release)
-            last = max(t_send, last)
-            out[k] = last
-        self._last_send = last
-        return out, lost
-
-    def packets(self, count: int, pose: Sequence[float], t_obs: float) -> PacketBatch:
-        """The next ``count`` packets (lost ones left out), the car at ``pose``, obstacles at ``t_obs``."""
-        f = self.flaws
-        rng = self.rng
-        first = self.next_index
-        t_send, lost = self._send_times(first, count)
-        self._index = first + count
-        keep = ~lost
-        self.lost += int(lost.sum())
-        idx = np.arange(first, first + count, dtype=np.float64)[keep]
-        n = idx.size
-        t_pkt = self.t0 + idx * self.period
-        az = self.rotor_azimuth_deg(t_pkt[:, None] + self._sel_t[None, :])
-        cx, cy, cyaw = (float(v) for v in pose)
-        m = self.mount
-        c, s = math.cos(cyaw), math.sin(cyaw)
-        origin = (cx + c * m.x - s * m.y, cy + s * m.x + c * m.y, m.z)
-        yaw = (cyaw + math.radians(m.yaw_deg)) - np.radians(az)
-        elev = np.broadcast_to(self._sel_el, yaw.shape)
-        r = self.caster.cast(origin, yaw.ravel(), elev.ravel(), t_obs).reshape(yaw.shape)
-        if f.noise_sigma > 0.0:
-            r = r + rng.normal(0.0, f.noise_sigma, r.shape)
-        no_return = ~np.isfinite(r) | (r < f.min_range) | (r > f.max_range)
-        if f.dropout > 0.0:
-            no_return |= rng.random(r.shape) < f.dropout
-        dist = np.zeros((n, BLOCKS_PER_PACKET * RECORDS_PER_BLOCK))
-        dist[:, self._sel] = np.where(no_return, 0.0, r)
-        block_az = self.rotor_azimuth_deg(t_pkt[:, None] + self._first_t[None, :])
-        stamps = (
-            self.timestamp_offset_us + np.round((t_pkt - self.t0) * 1e6).astype(np.int64)
-        ) % HOUR_US
-        self.sent += n
-        return PacketBatch(
-            t_send[keep], block_az, dist.reshape(n, BLOCKS_PER_PACKET, RECORDS_PER_BLOCK), stamps
-        )
-
-
-@dataclass
-class PacketBatch:
-    """Packets as arrays: send times (n,), block azimuths (n, 12), ranges (n, 12, 32), stamps."""
-
-    t_send: FloatArray
-    azimuth_deg: FloatArray
-    distance_m: FloatArray
-    timestamp_us: npt.NDArray[np.int64]
-
-    @classmethod
-    def empty(cls) -> PacketBatch:
-        """No packets."""
-        return cls(
-            np.zeros(0),
-            np.zeros((0, BLOCKS_PER_PACKET)),
-            np.zeros((0, BLOCKS_PER_PACKET, RECORDS_PER_BLOCK)),
-            np.zeros(0, dtype=np.int64),
-        )
-
-    def __len__(self) -> int:
-        return int(self.t_send.size)
-
-    def concat(self, other: PacketBatch) -> PacketBatch:
-        """Both batches, in order."""
-        return PacketBatch(
-            np.concatenate([self.t_send, other.t_send]),
-            np.concatenate([self.azimuth_deg, other.azimuth_deg]),
-            np.concatenate([self.distance_m, other.distance_m]),
-            np.concatenate([self.timestamp_us, other.timestamp_us]),
-        )
-
-    def split(self, t: float) -> tuple[PacketBatch, PacketBatch]:
-        """(the packets sent by ``t``, the rest); send times are monotonic."""
-        k = int(np.searchsorted(self.t_send, t, side="right"))
-        return (
-            PacketBatch(
-                self.t_send[:k], self.azimuth_deg[:k], self.distance_m[:k], self.timestamp_us[:k]
-            ),
-            PacketBatch(
-                self.t_send[k:], self.azimuth_deg[k:], self.distance_m[k:], self.timestamp_us[k:]
-            ),
-        )
 
 
 def encode_command(command: VescCommand) -> bytes:
@@ -288,15 +130,7 @@ class LockstepSim:
         self.assembler = make_assembler(cfg, self.stack.sectors)
         flaws = lidar_flaws(scenario)
         self.caster = RayCaster(self.world, max_range=flaws.max_range)
-        spec_probe = VLP16Model(self.caster, seed=0)
-        spec = spec_probe.spec
-        elev = [
-            math.radians(spec.elevation_deg[spec.laser_of_ring[r]]) for r in range(spec.n_lasers)
-        ]
-        self.rings = usable_rings(cfg, elev, spec.horizontal_ring)
-        self.lidar = GroupedLidar(
-            self.caster, mount=mount_pose(cfg), flaws=flaws, seed=seed, rings=self.rings
-        )
+        self.lidar = VLP16Model(self.caster, mount=mount_pose(cfg), flaws=flaws, seed=seed)
         self.vehicle = Vehicle(self.world, start=start_pose(scenario, self.world), t=0.0)
         self.commands = CommandLog()
         conv = self.stack.conversion
@@ -304,8 +138,14 @@ class LockstepSim:
         def on_command(v: SimVesc, now: float) -> None:
             self.commands.add(now, v.mode, v.commanded_speed, v.commanded_steering)
 
+        # The serial link carries no CAN STATUS broadcasts (poll() would build them only
+        # to be dropped: ~8% of a run's CPU), so both rates are off.
         self.vesc = SimVesc(
-            controller_id=cfg.vesc.controller_id, conversion=conv, on_command=on_command
+            controller_id=cfg.vesc.controller_id,
+            conversion=conv,
+            on_command=on_command,
+            can_rate1_hz=0.0,
+            can_rate2_hz=0.0,
         )
         self._unframer = Unframer()
         self.telemetry: Telemetry | None = None
@@ -432,7 +272,7 @@ class LockstepSim:
                     a = lid.packet_time(first + k)
                     t_cast = 0.5 * (a + lid.nominal_send_time(first + k + PACKETS_PER_CAST - 1))
                     held = held.concat(
-                        lid.packets(PACKETS_PER_CAST, self.predict_pose(t_cast), t_cast)
+                        lid.next_packets(PACKETS_PER_CAST, self.predict_pose(t_cast), t_cast)
                     )
                 ready, self._held = held.split(t_end)
                 scans: deque[LaserScan] = deque()

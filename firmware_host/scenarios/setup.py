@@ -6,10 +6,10 @@ so they run the same scenario the same way.
 Runtime config for a scenario, in order (later wins):
 
 1. the shipped simulated-car config (``firmware_host/data/sim.toml``), or ``--config``;
-2. :data:`SCENARIO_DEFAULTS`: ``lidar.scan_mode = "ring"``. The lockstep runner casts
-   only the rings the scan can use; in ring mode that is one ring of 16, which is what
-   makes it fast enough (see ``firmware_host.scenarios.lockstep``). HIL runs the full
-   16-ring sensor either way (the projector drops the other rings' records);
+2. :data:`SCENARIO_DEFAULTS`: empty, so scenarios test what the car runs (the runtime's
+   ``lidar.scan_mode``, ``band``). Both runners simulate all 16 rings (lockstep fast
+   enough for it since the simulated VLP-16 casts each firing sequence as one fan, see
+   ``drivers.sim.raycast``); a scenario or ``--set`` may still choose ``ring``;
 3. the scenario's ``[follower]`` side, distance and speed, and ``limits.max_speed``
    raised to at least the scenario's speed;
 4. the scenario's ``[config.SECTION]`` tables;
@@ -31,7 +31,7 @@ from drivers.sim.world import Pose2D, World, load_world
 from firmware_host.config import Config, default_sim_config, replace
 from firmware_host.scenarios.schema import Scenario, ScenarioError
 
-SCENARIO_DEFAULTS: dict[str, dict[str, Any]] = {"lidar": {"scan_mode": "ring"}}
+SCENARIO_DEFAULTS: dict[str, dict[str, Any]] = {}
 
 
 class ScenarioSkipped(Exception):

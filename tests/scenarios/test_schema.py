@@ -54,7 +54,7 @@ def test_full_scenario_round_trip() -> None:
     cfg = runtime_config(sc)
     assert (cfg.follower.side, cfg.follower.distance, cfg.follower.speed) == ("left", 0.8, 3.0)
     assert cfg.follower.fit == "lsq" and cfg.limits.max_speed >= 3.0
-    assert cfg.lidar.scan_mode == "ring"
+    assert cfg.lidar.scan_mode == "band"  # the runtime's default: what the car runs
     flaws = lidar_flaws(sc)
     assert flaws.dropout == 0.1 and flaws.burst_packets == (2, 4)
     world = build_world(sc)

@@ -86,7 +86,8 @@ def test_mount_pose_and_azimuth_convention(mount_yaw: float) -> None:
     sy = 0.1 * math.sin(car_yaw) + 0.2 * math.cos(car_yaw)  # the walls run along x
     for i in range(0, 80, 7):  # spread over a rotation
         _az, ranges = m.measure(i, (0.0, 0.0, car_yaw))
-        az_rec = m.rotor_azimuth_deg(m.packet_time(i) + VLP_16.slot_time_s[0])
+        # Each firing sequence (16 records) is cast at its mean firing time.
+        az_rec = np.repeat(m.rotor_azimuth_deg(m.packet_time(i) + m.sequence_time_s), 16)
         world_yaw = car_yaw + np.radians(mount_yaw - az_rec)
         elev = VLP_16.slot_elevation
         got = ranges.ravel()
