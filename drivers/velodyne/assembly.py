@@ -52,10 +52,11 @@ the same window logic.
 
 from __future__ import annotations
 
+import bisect
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -89,6 +90,7 @@ F32Array = npt.NDArray[np.float32]
 IntArray = npt.NDArray[np.intp]
 RangeArray = npt.NDArray[np.floating]
 ScanMode = Literal["ring", "band"]
+_A = TypeVar("_A", bound=npt.NDArray[Any])
 
 _TWO_PI = 2.0 * math.pi
 _HOUR_US = 3_600_000_000
@@ -98,6 +100,13 @@ _DUAL = 0x39
 # rad: a point's bin angle vs its rotor azimuth, float32 rounding (a few 1e-7) with room
 _ANGLE_EPS = 1e-5
 _F_CDEG_TO_RAD = np.float32(math.pi / 18000.0)  # the codec's factor, the same float32
+# A window's plan: (_ACC, first, end) positions taken, (_EMIT, sort key, received time),
+# (_BEGIN, 0, 0.0) a new instance.
+_ACC, _EMIT, _BEGIN = 0, 1, 2
+_MAX_HELD = 64  # packets held at most (85 ms at 754 packets/s)
+_Action = tuple[int, int, float]
+_Over = Callable[[int, int], int]  # first position in [a, b) past the end, else b
+_Minima = tuple[dict[int, int], npt.NDArray[np.floating]]
 
 
 @dataclass(frozen=True)
@@ -199,7 +208,13 @@ class LaserScanProjector:
         """The per-laser selection and geometry tables of this projector for ``spec``."""
         tab = self._tables.get(spec.name)
         if tab is None or tab.spec is not spec:
-            tab = self._tables[spec.name] = _ScanTables(self, spec)
+            # Shared by projectors with the same selection (a few ms to build).
+            key: tuple[object, ...] = (spec.name, self.mode, self.ring_for(spec), self.range_min)
+            key += (self.z_min, self.z_max, self.mount.z) if self.mode == "band" else ()
+            tab = _SCAN_TABLES.get(key)
+            if tab is None or tab.spec is not spec:
+                tab = _SCAN_TABLES[key] = _ScanTables(self, spec)
+            self._tables[spec.name] = tab
         return tab
 
     def project(self, batch: PointBatch) -> tuple[IntArray, IntArray, FloatArray]:
@@ -210,26 +225,32 @@ class LaserScanProjector:
             return idx[keep], bins[keep], rng[keep].astype(np.float64)
         return idx, bins, rng.astype(np.float64)
 
-    def _project(self, batch: PointBatch) -> tuple[IntArray, IntArray, RangeArray]:
+    def _project(
+        self, batch: PointBatch, *, wrap: bool = True
+    ) -> tuple[IntArray, IntArray, RangeArray]:
         """(record index, bin, range) of the selected records; with ``yaw_only`` the
-        records outside the robot-frame range limits are kept with range inf."""
+        records outside the robot-frame range limits are kept with range inf (and
+        without ``wrap`` a bin may be ``n_bins``, see ``project_yaw``)."""
         if self.yaw_only:
             tab = self.tables(batch.spec)
             n = batch.n_packets
             d = batch.distance
             idx = np.flatnonzero((d >= tab.tile("lo", n)) & (d <= tab.tile("hi", n)))
-            bins, rng = self.project_yaw(d[idx], batch.azimuth[idx], tab.tile("cos_el", n)[idx])
+            bins, rng = self.project_yaw(
+                d[idx], batch.azimuth[idx], tab.tile("cos_el", n)[idx], wrap=wrap
+            )
             return idx, bins, rng
         return self._project_tilted(batch)
 
     def project_yaw(
-        self, distance: F32Array, azimuth: F32Array, cos_el: F32Array
+        self, distance: F32Array, azimuth: F32Array, cos_el: F32Array, *, wrap: bool = True
     ) -> tuple[IntArray, F32Array]:
         """Bins and robot-frame ranges of records (yaw-only mounts), float32.
 
         ``distance`` (m), ``azimuth`` (rad, the record's own) and ``cos_el`` (its
         laser's) per record; a range outside [range_min, range_max] comes back inf.
-        Elementwise, so a record gets the same bin and range in any batch.
+        Elementwise, so a record gets the same bin and range in any batch. Without
+        ``wrap`` a bin may be ``n_bins`` (the angle pi, which is bin 0).
         """
         # Robot frame: x = mx + xy cos(yaw - az), y = my + xy sin(yaw - az)
         # (the sensor's azimuth is clockwise, its y = -xy sin(az)).
@@ -241,13 +262,20 @@ class LaserScanProjector:
             xr += self._mx32
         if self._my32:
             yr += self._my32
-        rng: F32Array = np.hypot(xr, yr)
         ang = np.arctan2(yr, xr)
+        # sqrt(x^2 + y^2): a seventh of np.hypot's cost here, and nothing to fear from
+        # overflow at these magnitudes (the sensor's ranges end at 131 m).
+        rng: F32Array = xr * xr
+        yr *= yr
+        rng += yr
+        np.sqrt(rng, out=rng)
         ang *= self._inv_inc32
         ang += self._bin0_32  # >= 0.5 - rounding: truncation is floor
         bins: IntArray = ang.astype(np.intp)
-        np.subtract(bins, self.n_bins, out=bins, where=bins >= self.n_bins)
-        np.copyto(rng, np.float32(np.inf), where=(rng < self._rmin32) | (rng > self._rmax32))
+        if wrap:
+            np.subtract(bins, self.n_bins, out=bins, where=bins >= self.n_bins)
+        if rng.size and (rng.min() < self._rmin32 or rng.max() > self._rmax32):
+            np.copyto(rng, np.float32(np.inf), where=(rng < self._rmin32) | (rng > self._rmax32))
         return bins, rng
 
     def _project_tilted(self, batch: PointBatch) -> tuple[IntArray, IntArray, FloatArray]:
@@ -400,20 +428,33 @@ class _ScanTables:
             "cos_el": spec.slot_cos_el.astype(np.float32),
             "az_offset": spec.slot_az_offset_cdeg.astype(np.float32),
         }
+        self._base16 = {"lo": self.lo16.reshape(-1), "size": self.size16.reshape(-1)}
         self._tiled: dict[str, npt.NDArray[np.float32]] = {}
+        self._tiled16: dict[str, npt.NDArray[np.uint16]] = {}
         self._capacity = 0
 
     def tile(self, name: str, n: int) -> npt.NDArray[np.float32]:
         """The per-slot table ``name`` repeated for ``n`` packets (read-only)."""
         if n > self._capacity:
             cap = max(n, 2 * self._capacity, 8)
-            self._tiled = {}
-            for key, base in self._base.items():
-                arr = np.tile(base, cap)
-                arr.setflags(write=False)
-                self._tiled[key] = arr
+            self._tiled = {k: _frozen(np.tile(v, cap)) for k, v in self._base.items()}
+            self._tiled16 = {k: _frozen(np.tile(v, cap)) for k, v in self._base16.items()}
             self._capacity = cap
         return self._tiled[name][: n * _P]
+
+    def tile16(self, name: str, n: int) -> npt.NDArray[np.uint16]:
+        """The raw-count limits ``lo``/``size`` per slot, repeated for ``n`` packets."""
+        if n > self._capacity:
+            self.tile("lo", n)
+        return self._tiled16[name][: n * _P]
+
+
+_SCAN_TABLES: dict[tuple[object, ...], _ScanTables] = {}
+
+
+def _frozen(arr: _A) -> _A:
+    arr.setflags(write=False)
+    return arr
 
 
 @dataclass(frozen=True, eq=False)
@@ -462,6 +503,7 @@ class _Window:
         self.active = False
         self.done = False
         self.last_phase: float | None = None
+        self.held_last: float | None = None  # upper bound of last_phase with held packets
         self.seq = 0
         self.ranges: RangeArray = np.full(n_bins, np.inf, dtype=dtype)
         self.t_lo = math.inf
@@ -470,9 +512,8 @@ class _Window:
         self.packets = 0
         self.chunks: list[tuple[PointBatch, npt.NDArray[np.intp], FloatArray]] = []
 
-    def begin(self) -> None:
-        self.active = True
-        self.done = False
+    def clear(self) -> None:
+        """A new instance's data (the flags are the planner's)."""
         self.ranges = np.full(self.n_bins, np.inf, dtype=self.dtype)
         self.t_lo = math.inf
         self.t_hi = -math.inf
@@ -516,11 +557,11 @@ class _Ctx:
     """
 
     __slots__ = (
-        "_ends",
-        "_extremes",
         "_faz_time",
-        "_kept",
+        "_may_wrap",
         "_order",
+        "_packet_bounds",
+        "_per_packet",
         "_scratch",
         "any_dual",
         "arrival",
@@ -532,6 +573,7 @@ class _Ctx:
         "fmin",
         "frad",
         "idx",
+        "n_bins",
         "rng",
         "size",
         "timing",
@@ -546,7 +588,10 @@ class _Ctx:
         idx: IntArray,
         bins: IntArray,
         rng: RangeArray,
+        n_bins: int,
         batch: PointBatch | None,
+        bounds: tuple[float, float] | None = None,
+        packet_bounds: list[tuple[float, float] | None] | None = None,
     ) -> None:
         self.timing = timing
         self.frad = frad
@@ -556,38 +601,49 @@ class _Ctx:
         ls, ld = timing.last_single, timing.last_dual
         self.base = [a - (ld if d else ls) for a, d in zip(arrival, dual, strict=True)]
         self.idx = idx
-        self.bins = bins
+        self.n_bins = n_bins
+        self.bins = bins  # may hold n_bins (= bin 0)
         self.rng = rng
         self.batch = batch
         self.size = len(arrival) * _P
-        self.fmin = float(frad.min())
-        self.fmax = float(frad.max())
+        # Bounds of the azimuths: exact, or (from the decoder's integers) a little wide;
+        # either way every record's azimuth lies in [fmin, fmax].
+        if bounds is None:
+            self.fmin = float(frad.min())
+            self.fmax = float(frad.max())
+        else:
+            self.fmin, self.fmax = bounds
         self._faz_time: FloatArray | None = None
         self._order: IntArray | None = None
-        self._kept: tuple[IntArray, IntArray, RangeArray] | None = None
         self._scratch: RangeArray | None = None
-        self._extremes: tuple[FloatArray, FloatArray, npt.NDArray[np.bool_]] | None = None
-        self._ends: tuple[FloatArray, FloatArray] | None = None
+        self._packet_bounds = packet_bounds
+        self._may_wrap: bool | None = None
+        self._per_packet: tuple[list[float], list[float], list[float], list[float]] | None = None
 
-    def extremes(self) -> tuple[FloatArray, FloatArray, npt.NDArray[np.bool_]]:
-        """Per packet: azimuth min, max, and whether it may drop by half a turn inside."""
-        if self._extremes is None:
-            per = self.frad.reshape(-1, _P)
-            lo = per.min(axis=1).astype(np.float64)
-            hi = per.max(axis=1).astype(np.float64)
-            self._extremes = (lo, hi, hi - lo > math.pi - 1e-6)
-        return self._extremes
-
-    def ends(self) -> tuple[FloatArray, FloatArray]:
-        """Per packet: the azimuth at its first and last position (records 0 and 383)."""
-        if self._ends is None:
+    def per_packet(self) -> tuple[list[float], list[float], list[float], list[float]]:
+        """Per packet: bounds of its azimuths (low, high; exact or a little wide) and the
+        exact azimuths at its first and last positions (records 0 and 383)."""
+        if self._per_packet is None:
+            n = len(self.arrival)
+            pb = self._packet_bounds if self._packet_bounds is not None else [None] * n
+            lows = [b[0] if b is not None else math.nan for b in pb]
+            highs = [b[1] if b is not None else math.nan for b in pb]
+            missing = [p for p, b in enumerate(pb) if b is None]
+            if missing:
+                per = self.frad.reshape(-1, _P)[missing]
+                mins, maxs = per.min(axis=1).tolist(), per.max(axis=1).tolist()
+                for p, lo, hi in zip(missing, mins, maxs, strict=True):
+                    lows[p], highs[p] = lo, hi
             f = self.frad
-            self._ends = (f[0::_P].astype(np.float64), f[_P - 1 :: _P].astype(np.float64))
-        return self._ends
+            self._per_packet = (lows, highs, f[0::_P].tolist(), f[_P - 1 :: _P].tolist())
+        return self._per_packet
 
     def packet_phases(self, p: int, start: float) -> FloatArray:
         """Rotor phase past ``start`` of packet ``p``'s positions (as ``phases``)."""
-        ph = self.faz_time()[p * _P : (p + 1) * _P] - start
+        if self.dual[p]:
+            ph = self.faz_time()[p * _P : (p + 1) * _P] - start
+        else:  # positions are records: no need to widen the whole batch
+            ph = self.frad[p * _P : (p + 1) * _P].astype(np.float64) - start
         ph += _TWO_PI * (ph < 0.0)
         return ph
 
@@ -619,26 +675,42 @@ class _Ctx:
         return ph
 
     def may_wrap_inside(self) -> bool:
-        """Whether some position's azimuth drops by more than half a turn (a window's
-        start can only be crossed inside the batch where the azimuth range allows)."""
-        if self.fmax - self.fmin <= math.pi - 1e-6:
+        """Whether some position's azimuth may drop by more than half a turn (then a
+        window's start may be crossed inside the batch whatever the extremes say)."""
+        limit = math.pi - 1e-6
+        if self.fmax - self.fmin <= limit:
             return False
-        f = self.faz_time()
-        return bool((f[1:] < f[:-1] - (math.pi - 1e-6)).any())
+        if self._may_wrap is None:
+            # Inside a packet (by its bounds), or between two packets (exactly).
+            lows, highs, firsts, lasts = self.per_packet()
+            self._may_wrap = any(h - lo > limit for lo, h in zip(lows, highs, strict=True)) or any(
+                f < p - limit for p, f in zip(lasts, firsts[1:], strict=False)
+            )
+        return self._may_wrap
 
-    def kept(self) -> tuple[IntArray, IntArray, RangeArray]:
-        """(position, bin, range) of the selected records, sorted by position."""
-        if self._kept is None:
-            order = self.order()
-            if order is None:
-                self._kept = (self.idx, self.bins, self.rng)
-            else:
-                pos = np.empty_like(order)
-                pos[order] = np.arange(order.size)
-                p = pos[self.idx]
-                srt = np.argsort(p, kind="stable")
-                self._kept = (p[srt], self.bins[srt], self.rng[srt])
-        return self._kept
+    def positions(self) -> IntArray:
+        """The selected records' positions (in ``idx`` order, not sorted)."""
+        order = self.order()
+        if order is None:
+            return self.idx
+        pos = np.empty_like(order)
+        pos[order] = np.arange(order.size)
+        return pos[self.idx]
+
+    def group_minima(self, cuts: list[int]) -> _Minima:
+        """Per interval between consecutive ``cuts`` (positions), the selected records'
+        minimum range per bin: rows of n_bins + 1 (the last one folded into bin 0)."""
+        nb1 = self.n_bins + 1
+        rows = np.full((len(cuts) - 1) * nb1, np.inf, dtype=self.rng.dtype)
+        if self.any_dual:
+            ids = np.searchsorted(np.asarray(cuts), self.positions(), side="right") - 1
+        else:  # positions are idx, sorted: split it at the cuts (few searches)
+            edges = np.searchsorted(self.idx, cuts)
+            ids = np.repeat(np.arange(len(cuts) - 1), np.diff(edges))
+        np.minimum.at(rows, ids * nb1 + self.bins, self.rng)
+        grid = rows.reshape(-1, nb1)
+        np.minimum(grid[:, 0], grid[:, self.n_bins], out=grid[:, 0])
+        return {c: i for i, c in enumerate(cuts)}, grid
 
     def times(self) -> FloatArray:
         """Every record's estimated time by position (for ``keep_points``)."""
@@ -698,6 +770,7 @@ class RotationAssembler:
         self._rotation = _Window(None, self.projector.n_bins, dtype=self._dtype)
         self._rotation.start = self.cut_angle
         self._sectors: dict[str, _Window] = {}
+        self._windows: tuple[_Window, ...] = (self._rotation,)
         self._spec: ModelSpec | None = None
         self._last_ts: int | None = None
         self._done_rotations: list[Rotation] = []
@@ -711,6 +784,10 @@ class RotationAssembler:
         self._scratch: dict[np.dtype[np.floating], RangeArray] = {}
         # Tests: always use the per-record window logic (the reference).
         self._per_record_windows = False
+        # Packets held for the next batch (see _may_hold); tests can turn it off.
+        self._defer = True
+        self._held: list[tuple[RawPackets, list[float]]] = []
+        self._held_n = 0
 
     # ------------------------------------------------------------------ public API
 
@@ -721,6 +798,7 @@ class RotationAssembler:
         """
         if name in self._sectors:
             raise ValueError(f"sector {name!r} is already registered")
+        self._release()
         if not -math.pi <= angle_lo < angle_hi <= math.pi:
             raise ValueError(
                 f"sector {name!r}: need -pi <= angle_lo < angle_hi <= pi, got "
@@ -730,12 +808,15 @@ class RotationAssembler:
         w = _Window(name, count, first, self._dtype)
         w.angle_lo, w.angle_hi = angle_lo, angle_hi
         self._sectors[name] = w
+        self._windows = (self._rotation, *self._sectors.values())
         if self._spec is not None:
             self._place_sector(w, self._spec)
 
     def remove_sector(self, name: str) -> None:
         """Stop producing scans for sector ``name``."""
+        self._release()
         del self._sectors[name]
+        self._windows = (self._rotation, *self._sectors.values())
 
     @property
     def sectors(self) -> tuple[str, ...]:
@@ -835,6 +916,7 @@ class RotationAssembler:
                 spec, n = decoded.spec, decoded.n_packets
                 dual = (decoded.packet_return_mode == _DUAL).tolist()
         if self._spec is None or self._spec is not spec:
+            self._release()
             self._spec = spec
             for w in self._sectors.values():
                 self._place_sector(w, spec)
@@ -939,14 +1021,40 @@ class RotationAssembler:
             arrival = [a for a, k in zip(arrival, accept, strict=True) if k]
             dual = [d for d, k in zip(dual, accept, strict=True) if k]
         self.packets += len(arrival)
+        if raw is not None:
+            if self._defer and self._may_hold(raw):
+                self._hold(raw, arrival)
+                return
+            if self._held:
+                raw, arrival = self._take_held(raw, arrival)
+                dual = raw.dual
+        elif self._held:
+            self._release(out)
+        self._project_and_run(raw, batch, arrival, dual, out)
+
+    def _project_and_run(
+        self,
+        raw: RawPackets | None,
+        batch: PointBatch | None,
+        arrival: list[float],
+        dual: list[bool],
+        out: list[tuple[int, int, LaserScan]],
+    ) -> None:
         proj = self.projector
         if raw is not None:
+            spec = raw.spec
+            tm = _timing(spec)
             tab = proj.tables(spec)
             n = raw.n
             dist = raw.distance_raw()
-            sel = (dist - tab.lo16) < tab.size16
-            idx: IntArray = np.flatnonzero(sel)
-            d = tab.lut[dist[sel]]
+            if n <= 8:  # fewer calls
+                sel = (dist - tab.lo16) < tab.size16
+                idx: IntArray = np.flatnonzero(sel)
+                d = tab.lut.take(dist[sel])
+            else:  # a contiguous copy is cheaper to index
+                flat = dist.reshape(-1)
+                idx = np.flatnonzero((flat - tab.tile16("lo", n)) < tab.tile16("size", n))
+                d = tab.lut.take(flat.take(idx))
             if tab.has_offsets:
                 faz = raw.firing_azimuth_cdeg()
                 frad: F32Array = faz * _F_CDEG_TO_RAD
@@ -954,105 +1062,219 @@ class RotationAssembler:
             else:
                 frad = raw.firing_azimuth()
                 az = frad[idx]
-            bins, rng = proj.project_yaw(d, az, tab.tile("cos_el", n)[idx])
-            ctx = _Ctx(tm, frad, dual, arrival, idx, bins, rng, None)
+            bins, rng = proj.project_yaw(d, az, tab.tile("cos_el", n)[idx], wrap=False)
+            ctx = _Ctx(
+                tm,
+                frad,
+                dual,
+                arrival,
+                idx,
+                bins,
+                rng,
+                proj.n_bins,
+                None,
+                raw.bounds,
+                raw.packet_bounds,
+            )
         else:
             assert batch is not None
-            idx, bins, rng_any = proj._project(batch)
-            ctx = _Ctx(tm, batch.firing_azimuth, dual, arrival, idx, bins, rng_any, batch)
-        self._run(self._rotation, ctx, out)
-        for w in self._sectors.values():
-            self._run(w, ctx, out)
+            tm = _timing(batch.spec)
+            idx, bins, rng_any = proj._project(batch, wrap=False)
+            ctx = _Ctx(
+                tm, batch.firing_azimuth, dual, arrival, idx, bins, rng_any, proj.n_bins, batch
+            )
+        self._run_windows(ctx, out)
         if ctx._scratch is not None:
             ctx._scratch[ctx.bins] = np.inf  # back to all inf for the next batch
+            ctx._scratch[0] = np.inf  # (bin n_bins was folded into it)
 
-    def _run(self, w: _Window, ctx: _Ctx, out: list[tuple[int, int, LaserScan]]) -> None:
+    # Held packets. A packet that, by the bounds of its azimuths, neither crosses a
+    # window's start nor (for an open sector) its end cannot complete or begin any
+    # scan, and leaves every window's flags and first time as they are: it is held
+    # (its header already counted) and processed with the next packet that may, in
+    # one vectorised batch, so that 1-2 packets per feed cost about what a batch of
+    # a dozen does. The scans, their values and the feed call that returns each are
+    # the same as without holding; a timeout, a poll, a new or removed sector and a
+    # model change first process what is held.
+
+    def _may_hold(self, raw: RawPackets) -> bool:
+        bounds = raw.bounds
+        if bounds is None or self._held_n + raw.n > _MAX_HELD:
+            return False
+        lo, hi = bounds
+        if hi - lo >= math.pi - 1e-6 or (self._held and self._held[0][0].spec is not raw.spec):
+            return False
+        tol = 1e-9  # phases are computed from these in float64: a few ulp
+        tops: list[float] = []
+        held = bool(self._held)
+        for w in self._windows:
+            s = w.start
+            if lo >= s:
+                lift = 0.0
+            elif hi < s:
+                lift = _TWO_PI
+            else:
+                return False  # the start may be crossed inside
+            last = w.held_last if held else w.last_phase
+            if last is not None and lo - s + lift - tol < last - math.pi:
+                return False  # may wrap against the previous packet
+            top = hi - s + lift + tol
+            if not w.is_rotation and w.active and not w.done and top > w.end:
+                return False  # may end inside
+            tops.append(top)
+        for w, top in zip(self._windows, tops, strict=True):
+            w.held_last = top  # an upper bound of its last phase, for the next check
+        return True
+
+    def _hold(self, raw: RawPackets, arrival: list[float]) -> None:
+        if not isinstance(raw.buffer, bytes):  # the caller may reuse its buffer
+            raw = raw.copy()
+        self._held.append((raw, arrival))
+        self._held_n += raw.n
+
+    def _take_held(
+        self, raw: RawPackets | None, arrival: list[float]
+    ) -> tuple[RawPackets, list[float]]:
+        parts = [r for r, _a in self._held]
+        times = [t for _r, a in self._held for t in a]
+        if raw is not None:
+            parts.append(raw)
+            times.extend(arrival)
+        self._held = []
+        self._held_n = 0
+        return RawPackets.concat(parts), times
+
+    def _release(self, out: list[tuple[int, int, LaserScan]] | None = None) -> None:
+        """Process the held packets now (they complete nothing by themselves)."""
+        if self._held:
+            raw, arrival = self._take_held(None, [])
+            sink: list[tuple[int, int, LaserScan]] = [] if out is None else out
+            self._project_and_run(raw, None, arrival, raw.dual, sink)
+
+    # The windows in two passes. Planning decides, per window and from the azimuths
+    # alone, where it wraps and ends and which positions it takes (the window's flags
+    # change here); then one grouped bin minimum over the batch's intervals serves
+    # every window's taken positions, and the plans are applied in order.
+
+    def _run_windows(self, ctx: _Ctx, out: list[tuple[int, int, LaserScan]]) -> None:
+        plans: list[tuple[_Window, list[_Action]]] = []
+        cuts = {0, ctx.size}
+        for w in self._windows:
+            plan: list[_Action] = []
+            self._plan(w, ctx, plan)
+            plans.append((w, plan))
+            for act in plan:
+                if act[0] == _ACC:
+                    cuts.add(act[1])
+                    cuts.add(int(act[2]))
+        minima = ctx.group_minima(sorted(cuts)) if len(cuts) > 2 else None
+        for w, plan in plans:
+            for act in plan:
+                if act[0] == _ACC:
+                    self._accumulate(w, act[1], int(act[2]), ctx, minima)
+                elif act[0] == _EMIT:
+                    out.append((act[1], len(out), self._emit(w, timed_out=False, received=act[2])))
+                else:
+                    w.clear()
+
+    def _plan(self, w: _Window, ctx: _Ctx, plan: list[_Action]) -> None:
         if self._per_record_windows:
-            self._run_records(w, ctx, out)
+            self._plan_records(w, ctx, plan)
             return
         s = w.start
         if (ctx.fmin >= s or ctx.fmax < s) and not ctx.may_wrap_inside():
-            self._run_whole(w, ctx, out, 0.0 if ctx.fmin >= s else _TWO_PI)
+            self._plan_whole(w, ctx, plan, 0.0 if ctx.fmin >= s else _TWO_PI)
         elif ctx.size > _P:
-            self._run_packets(w, ctx, out)
+            self._plan_packets(w, ctx, plan)
         else:
-            self._run_records(w, ctx, out)
+            self._plan_records(w, ctx, plan)
 
-    def _run_whole(
-        self, w: _Window, ctx: _Ctx, out: list[tuple[int, int, LaserScan]], lift: float
+    @staticmethod
+    def _segment(
+        w: _Window, ctx: _Ctx, plan: list[_Action], k: int, a: int, b: int, first_over: _Over
     ) -> None:
+        """The state machine over one run of positions [a, b) between crossings of the
+        window's start (k > 0: [a, b) starts with one)."""
+        if k > 0:
+            if w.active and not w.done:
+                plan.append((_EMIT, a - 1, ctx.arrival[a // _P]))
+            plan.append((_BEGIN, 0, 0.0))
+            w.active, w.done = True, False
+        if not w.active or w.done or b <= a:
+            return
+        e = b if w.is_rotation else first_over(a, b)
+        if e > a:
+            plan.append((_ACC, a, e))
+        if e < b:
+            # Complete: the packet holding the first position past the end finished it.
+            plan.append((_EMIT, e, ctx.arrival[e // _P]))
+            w.done = True
+
+    def _plan_whole(self, w: _Window, ctx: _Ctx, plan: list[_Action], lift: float) -> None:
         """The window's start is not crossed inside the batch: every phase is
         azimuth - start + lift (one constant), so the batch's extremes decide, and
         single records matter only where the window ends inside it."""
         s = w.start
         size = ctx.size
-        ph_first = float(ctx.frad[0]) - s  # position 0 and size-1 are those records
+        ph_first = float(ctx.frad[0]) - s  # positions 0 and size-1 are those records
         ph_last = float(ctx.frad[size - 1]) - s
         if lift:
             ph_first += lift
             ph_last += lift
+
+        def first_over(a: int, b: int) -> int:
+            top = ctx.fmax - s
+            if lift:
+                top += lift
+            if top > w.end:
+                over = np.flatnonzero(ctx.phases(s) > w.end)
+                if over.size:  # (the bound may be a little wide)
+                    return int(over[0])
+            return b
+
         if w.last_phase is not None and ph_first < w.last_phase - math.pi:
-            if w.active and not w.done:
-                out.append((-1, len(out), self._emit(w, timed_out=False, received=ctx.arrival[0])))
-            w.begin()
-        if w.active and not w.done:
-            e = size
-            if not w.is_rotation:
-                ph_max = ctx.fmax - s
-                if lift:
-                    ph_max += lift
-                if ph_max > w.end:
-                    e = int(np.argmax(ctx.phases(s) > w.end))
-            if e > 0:
-                self._accumulate(w, 0, e, ctx)
-            if e < size:
-                done = self._emit(w, timed_out=False, received=ctx.arrival[e // _P])
-                out.append((e, len(out), done))
+            self._segment(w, ctx, plan, 1, 0, size, first_over)
+        else:
+            self._segment(w, ctx, plan, 0, 0, size, first_over)
         w.last_phase = ph_last
 
-    def _run_packets(self, w: _Window, ctx: _Ctx, out: list[tuple[int, int, LaserScan]]) -> None:
-        """The per-record logic's result from per-packet extremes: only the packets where
-        the window's start is crossed (or the azimuth jumps) and the first packet past
-        its end are looked at record by record."""
+    def _plan_packets(self, w: _Window, ctx: _Ctx, plan: list[_Action]) -> None:
+        """The per-record logic's result, packet by packet: only the packets where the
+        window's start may be crossed (or the azimuth may jump) and the first packet
+        past its end are looked at record by record; the others by their bounds."""
         s = w.start
-        pmin, pmax, jumpy = ctx.extremes()
-        f0, f1 = ctx.ends()
-        ph0 = f0 - s
-        ph0 += _TWO_PI * (ph0 < 0.0)
-        ph1 = f1 - s
-        ph1 += _TWO_PI * (ph1 < 0.0)
-        # Packets whose records' phases are not all (azimuth - start + one constant).
-        mixed = ((pmin < s) & (pmax >= s)) | jumpy
+        end = w.end
+        sector = not w.is_rotation
+        lows, highs, firsts, lasts = ctx.per_packet()
         wraps: list[int] = []
-        if w.last_phase is not None and ph0[0] < w.last_phase - math.pi:
-            wraps.append(0)
-        # Between packets: exact, from the records at their ends.
-        wraps.extend(((np.flatnonzero(ph0[1:] < ph1[:-1] - math.pi) + 1) * _P).tolist())
-        cache: dict[int, FloatArray] = {}
-        for p in np.flatnonzero(mixed).tolist():
-            pp = cache[p] = ctx.packet_phases(p, s)
-            wraps.extend((np.flatnonzero(pp[1:] < pp[:-1] - math.pi) + (p * _P + 1)).tolist())
-        wraps.sort()
         over_pkts: list[int] = []
-        if not w.is_rotation:
-            lift = np.where(pmax < s, _TWO_PI, 0.0)
-            top = pmax - s + lift
-            for p in cache:
-                top[p] = cache[p].max()
-            over_pkts = np.flatnonzero(top > w.end).tolist()
-        size = ctx.size
-        starts = [0, *wraps]
-        ends = [*wraps, size]
-        for k, (a, b) in enumerate(zip(starts, ends, strict=True)):
-            if k > 0:
-                if w.active and not w.done:
-                    done = self._emit(w, timed_out=False, received=ctx.arrival[a // _P])
-                    out.append((a - 1, len(out), done))
-                w.begin()
-            if not w.active or w.done or b <= a:
-                continue
-            e = b
-            for p in over_pkts:
+        cache: dict[int, FloatArray] = {}
+        last = w.last_phase
+        limit = math.pi - 1e-6
+        for p, (lo, hi, f0, f1) in enumerate(zip(lows, highs, firsts, lasts, strict=True)):
+            ph0 = f0 - s  # the float64 arithmetic of ``phases``
+            if ph0 < 0.0:
+                ph0 += _TWO_PI
+            if last is not None and ph0 < last - math.pi:
+                wraps.append(p * _P)  # between packets: exact, from the records at the ends
+            if (lo < s <= hi) or hi - lo > limit:
+                # Phases not all (azimuth - start + one constant): record by record.
+                pp = cache[p] = ctx.packet_phases(p, s)
+                inside = np.flatnonzero(pp[1:] < pp[:-1] - math.pi)
+                if inside.size:
+                    wraps.extend((inside + (p * _P + 1)).tolist())
+                top = float(pp.max()) if sector else 0.0
+            else:
+                top = hi - s + (_TWO_PI if hi < s else 0.0)
+            if sector and top > end:
+                over_pkts.append(p)  # may hold a position past the end
+            last = f1 - s
+            if last < 0.0:
+                last += _TWO_PI
+        wraps.sort()
+
+        def first_over(a: int, b: int) -> int:
+            for p in over_pkts[bisect.bisect_left(over_pkts, a // _P) :]:
                 lo, hi = max(a, p * _P), min(b, (p + 1) * _P)
                 if hi <= lo:
                     if p * _P >= b:
@@ -1060,47 +1282,36 @@ class RotationAssembler:
                     continue
                 if p not in cache:
                     cache[p] = ctx.packet_phases(p, s)
-                hit = np.flatnonzero(cache[p][lo - p * _P : hi - p * _P] > w.end)
+                hit = np.flatnonzero(cache[p][lo - p * _P : hi - p * _P] > end)
                 if hit.size:
-                    e = lo + int(hit[0])
-                    break
-            if e > a:
-                self._accumulate(w, a, e, ctx)
-            if e < b:
-                done = self._emit(w, timed_out=False, received=ctx.arrival[e // _P])
-                out.append((e, len(out), done))
-        w.last_phase = float(ph1[-1])
+                    return lo + int(hit[0])
+            return b
 
-    def _run_records(self, w: _Window, ctx: _Ctx, out: list[tuple[int, int, LaserScan]]) -> None:
-        """The per-record window logic (the window's start lies inside the batch)."""
+        starts = [0, *wraps]
+        ends = [*wraps, ctx.size]
+        for k, (a, b) in enumerate(zip(starts, ends, strict=True)):
+            self._segment(w, ctx, plan, k, a, b, first_over)
+        w.last_phase = last
+
+    def _plan_records(self, w: _Window, ctx: _Ctx, plan: list[_Action]) -> None:
+        """The per-record window logic (the reference the others reproduce)."""
         ph = ctx.phases(w.start)
         # A drop of more than half a turn is the rotor crossing the window's start.
         wraps = (np.flatnonzero(ph[1:] < ph[:-1] - math.pi) + 1).tolist()
         if w.last_phase is not None and ph[0] < w.last_phase - math.pi:
             wraps.insert(0, 0)
+
+        def first_over(a: int, b: int) -> int:
+            over = np.flatnonzero(ph[a:b] > w.end)
+            return a + int(over[0]) if over.size else b
+
         starts = [0, *wraps]
         ends = [*wraps, ph.size]
         for k, (a, b) in enumerate(zip(starts, ends, strict=True)):
-            if k > 0:
-                if w.active and not w.done:
-                    done = self._emit(w, timed_out=False, received=ctx.arrival[a // _P])
-                    out.append((a - 1, len(out), done))
-                w.begin()
-            if not w.active or w.done or b <= a:
-                continue
-            e = b
-            if not w.is_rotation:
-                over = np.flatnonzero(ph[a:b] > w.end)
-                if over.size:
-                    e = a + int(over[0])
-            if e > a:
-                self._accumulate(w, a, e, ctx)
-            if e < b:
-                done = self._emit(w, timed_out=False, received=ctx.arrival[e // _P])
-                out.append((e, len(out), done))
+            self._segment(w, ctx, plan, k, a, b, first_over)
         w.last_phase = float(ph[-1])
 
-    def _accumulate(self, w: _Window, a: int, e: int, ctx: _Ctx) -> None:
+    def _accumulate(self, w: _Window, a: int, e: int, ctx: _Ctx, minima: _Minima | None) -> None:
         w.t_lo = min(w.t_lo, ctx.time_at(a))
         w.t_hi = max(w.t_hi, ctx.time_at(e - 1))
         first_pkt, last_pkt = a // _P, (e - 1) // _P
@@ -1108,43 +1319,38 @@ class RotationAssembler:
         # A window instance takes at most one run of records from each batch, and a
         # packet lies wholly in one batch, so no packet is counted twice.
         w.packets += last_pkt - first_pkt + 1
-        if a == 0 and e == ctx.size:
-            # The whole batch: its per-bin minimum is computed once for all windows.
+        f = w.first_bin
+        if minima is None:
+            # The whole batch (a == 0, e == size): its per-bin minimum, once for all.
             sc = ctx._scratch
             if sc is None:
-                sc = self._scratch.get(ctx.rng.dtype)
-                if sc is None:
-                    sc = self._scratch[ctx.rng.dtype] = np.full(
-                        self.projector.n_bins, np.inf, dtype=ctx.rng.dtype
-                    )
+                sc = ctx._scratch = self._shared_scratch(ctx.rng.dtype)
                 np.minimum.at(sc, ctx.bins, ctx.rng)
-                ctx._scratch = sc
-            if w.is_rotation:
-                np.minimum(w.ranges, sc, out=w.ranges)
-            else:
-                f = w.first_bin
-                np.minimum(w.ranges, sc[f : f + w.n_bins], out=w.ranges)
+                n_bins = self.projector.n_bins
+                if sc[n_bins] < sc[0]:  # the angle pi is bin 0
+                    sc[0] = sc[n_bins]
+            np.minimum(w.ranges, sc[f : f + w.n_bins], out=w.ranges)
         else:
-            pos, bins, rng = ctx.kept()
-            k0, k1 = np.searchsorted(pos, (a, e))
-            if k1 > k0:
-                seg_bins = bins[k0:k1]
-                seg_rng = rng[k0:k1]
-                if w.is_rotation:
-                    np.minimum.at(w.ranges, seg_bins, seg_rng)
-                else:
-                    local = seg_bins - w.first_bin
-                    m = (local >= 0) & (local < w.n_bins)
-                    np.minimum.at(w.ranges, local[m], seg_rng[m])
+            index, rows = minima
+            r0, r1 = index[a], index[e]
+            block = rows[r0:r1, f : f + w.n_bins]
+            np.minimum(w.ranges, block[0] if r1 - r0 == 1 else block.min(axis=0), out=w.ranges)
         if w.is_rotation and self.keep_points and ctx.batch is not None:
             order = ctx.order()
             rec = np.arange(a, e) if order is None else order[a:e]
             keep = ctx.batch.valid[rec]
             w.chunks.append((ctx.batch, rec[keep], ctx.times()[a:e][keep]))
 
+    def _shared_scratch(self, dtype: np.dtype[np.floating]) -> RangeArray:
+        """An all-inf bin array (one more bin: an unwrapped bin n_bins lands there),
+        filled with a batch's per-bin minimum and reset after the batch."""
+        sc = self._scratch.get(dtype)
+        if sc is None:
+            sc = self._scratch[dtype] = np.full(self.projector.n_bins + 1, np.inf, dtype=dtype)
+        return sc
+
     def _emit(self, w: _Window, *, timed_out: bool, received: float | None = None) -> LaserScan:
-        w.active = True
-        w.done = True
+        """The window's scan (its flags are the caller's: planned, or a timeout)."""
         first = self.projector.angle_min + w.first_bin * self.projector.angle_increment
         scan = LaserScan(
             angle_min=first,
@@ -1172,12 +1378,21 @@ class RotationAssembler:
 
     def _timeouts(self, now: float) -> list[LaserScan]:
         scans: list[LaserScan] = []
-        for w in (self._rotation, *self._sectors.values()):
-            if w.active and not w.done and w.t_lo < math.inf and now - w.t_lo > self.timeout:
+        limit = now - self.timeout + 1e-9  # a pre-filter; _times_out decides exactly
+        due = [w for w in self._windows if w.active and not w.done and w.t_lo < limit]
+        if not due:
+            return scans
+        if self._held:
+            self._release()  # the timed-out scan holds them (holding changes no flag)
+        for w in due:
+            if self._times_out(w, now):
                 scans.append(self._emit(w, timed_out=True))
                 # Wait for the next crossing of the window's start before collecting.
-                w.active = False
+                w.active, w.done = False, True
         return scans
+
+    def _times_out(self, w: _Window, now: float) -> bool:
+        return w.active and not w.done and w.t_lo < math.inf and now - w.t_lo > self.timeout
 
     def _place_sector(self, w: _Window, spec: ModelSpec) -> None:
         p = self.projector

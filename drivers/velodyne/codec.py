@@ -207,7 +207,19 @@ class RawPackets:
     ``return_mode`` (the raw bytes) and ``dual``; ``spec`` is the model used.
     """
 
-    __slots__ = ("_az", "_gap", "buffer", "dual", "n", "return_mode", "spec", "timestamp_us")
+    __slots__ = (
+        "_az",
+        "_gap",
+        "_no_wrap",
+        "bounds",
+        "buffer",
+        "dual",
+        "n",
+        "packet_bounds",
+        "return_mode",
+        "spec",
+        "timestamp_us",
+    )
 
     def __init__(
         self,
@@ -217,8 +229,8 @@ class RawPackets:
         timestamp_us: list[int],
         return_mode: list[int],
         dual: list[bool],
-        az: F32Array,
-        gap: F32Array,
+        az: F32Array | list[int],
+        gap: F32Array | list[int],
     ) -> None:
         self.buffer = buffer
         self.n = n
@@ -226,8 +238,15 @@ class RawPackets:
         self.timestamp_us = timestamp_us
         self.return_mode = return_mode
         self.dual = dual
-        self._az = az  # (n, 12) block azimuths (0.01 deg, 36000 read as 0)
-        self._gap = gap  # (n, 12) azimuth step to the next firing block (0.01 deg)
+        # (n, 12) block azimuths (0.01 deg, 36000 read as 0) and azimuth steps to the
+        # next firing block: float32 arrays, or (a few packets) flat lists of ints.
+        self._az = az
+        self._gap = gap
+        #: (low, high) rad enclosing every ``firing_azimuth()`` value, or None; the same
+        #: per packet (None where a packet may reach 36000, i.e. wrap to 0).
+        self.bounds: tuple[float, float] | None = None
+        self.packet_bounds: list[tuple[float, float] | None] = [None] * n
+        self._no_wrap = False  # no record's interpolated azimuth reaches 36000
 
     def distance_raw(self) -> U16Array:
         """The raw distances (model units, 0 = no return), shape (n, 12, 32): a view."""
@@ -240,17 +259,79 @@ class RawPackets:
         )
         return view
 
+    def _set_bounds(self, lows: list[int], highs: list[float]) -> None:
+        """Per packet, bounds of the interpolated azimuths from the integers (0.01 deg):
+        a record lies at most its block's gap (times < 1) past its block, so the
+        consumer need not reduce over the records. Widened for the float32 rounding."""
+        pb: list[tuple[float, float] | None] = [
+            (lo * _CDEG_TO_RAD - 1e-5, hi * _CDEG_TO_RAD + 1e-5)
+            if hi < _MAX_AZIMUTH_CDEG - 1
+            else None
+            for lo, hi in zip(lows, highs, strict=True)
+        ]
+        self.packet_bounds = pb
+        if None not in pb:
+            self._no_wrap = True
+            self.bounds = (min(b[0] for b in pb if b), max(b[1] for b in pb if b))
+
+    def _arrays(self) -> tuple[F32Array, F32Array]:
+        az, gap = self._az, self._gap
+        if isinstance(az, list) or isinstance(gap, list):
+            both = np.array([az, gap], dtype=np.float32).reshape(2, self.n, BLOCKS_PER_PACKET)
+            self._az, self._gap = az, gap = both[0], both[1]
+        return az, gap
+
     def firing_azimuth_cdeg(self) -> F32Array:
         """Per record (384 per packet), the rotor azimuth at its firing, 0.01 deg."""
-        return _interpolate(self._az, self._gap, _tables(self.spec))
+        az, gap = self._arrays()
+        return _interpolate(az, gap, _tables(self.spec), self._no_wrap)
 
     def firing_azimuth(self) -> F32Array:
         """Per record, as ``PointBatch.firing_azimuth`` (rad, float32)."""
         faz: F32Array = self.firing_azimuth_cdeg() * _F_CDEG_TO_RAD
         return faz
 
+    def copy(self) -> RawPackets:
+        """The same packets with their own copy of the bytes."""
+        size = self.n * DATA_PACKET_SIZE
+        out = RawPackets(
+            bytes(memoryview(self.buffer).cast("B")[:size]),
+            self.n,
+            self.spec,
+            self.timestamp_us,
+            self.return_mode,
+            self.dual,
+            self._az,
+            self._gap,
+        )
+        out.bounds, out.packet_bounds, out._no_wrap = self.bounds, self.packet_bounds, self._no_wrap
+        return out
+
+    @staticmethod
+    def concat(parts: Sequence[RawPackets]) -> RawPackets:
+        """Consecutive batches (of one model) as one."""
+        if len(parts) == 1:
+            return parts[0]
+        size = DATA_PACKET_SIZE
+        out = RawPackets(
+            b"".join(memoryview(p.buffer).cast("B")[: p.n * size] for p in parts),
+            sum(p.n for p in parts),
+            parts[0].spec,
+            [t for p in parts for t in p.timestamp_us],
+            [m for p in parts for m in p.return_mode],
+            [d for p in parts for d in p.dual],
+            *_joined([p._az for p in parts], [p._gap for p in parts]),
+        )
+        out.packet_bounds = [b for p in parts for b in p.packet_bounds]
+        bounds = [p.bounds for p in parts]
+        if all(b is not None for b in bounds):
+            out.bounds = (min(b[0] for b in bounds if b), max(b[1] for b in bounds if b))
+        out._no_wrap = all(p._no_wrap for p in parts)
+        return out
+
     def subset(self, keep: Sequence[bool]) -> RawPackets:
         """The packets where ``keep`` is True (a copy of their bytes)."""
+        az, gap = self._arrays()
         mv = memoryview(self.buffer)
         idx = [i for i, k in enumerate(keep) if k]
         buf = b"".join(mv[i * DATA_PACKET_SIZE : (i + 1) * DATA_PACKET_SIZE] for i in idx)
@@ -261,9 +342,28 @@ class RawPackets:
             [self.timestamp_us[i] for i in idx],
             [self.return_mode[i] for i in idx],
             [self.dual[i] for i in idx],
-            self._az[idx],
-            self._gap[idx],
+            az[idx],
+            gap[idx],
         )
+        # (bounds and the no-wrap hint are dropped: they are optional)
+
+
+def _joined(
+    azs: list[F32Array | list[int]], gaps: list[F32Array | list[int]]
+) -> tuple[F32Array | list[int], F32Array | list[int]]:
+    flat_a: list[int] = []
+    flat_g: list[int] = []
+    for a, g in zip(azs, gaps, strict=True):
+        if not isinstance(a, list) or not isinstance(g, list):
+            break
+        flat_a += a
+        flat_g += g
+    else:
+        return flat_a, flat_g
+    blocks = BLOCKS_PER_PACKET
+    arr = [np.asarray(a, dtype=np.float32).reshape(-1, blocks) for a in azs]
+    grr = [np.asarray(g, dtype=np.float32).reshape(-1, blocks) for g in gaps]
+    return np.concatenate(arr), np.concatenate(grr)
 
 
 def _model_arg(model: str | ModelSpec | None) -> ModelSpec | None:
@@ -388,8 +488,19 @@ class VelodyneDecoder:
                 products.append(h[_NHDR + 2])
             spec = self._account(products, modes)
             dual = [m == _DUAL for m in modes]
-            az_f, gap_f = _block_gaps_py(azimuths, dual)
-            return RawPackets(buffer, n, spec, stamps, modes, dual, az_f, gap_f)
+            azs, gaps = _block_gaps_py(azimuths, dual)
+            # The arrays are made when the records are needed (held packets: once
+            # for the whole batch).
+            out = RawPackets(buffer, n, spec, stamps, modes, dual, azs, gaps)
+            fmax = _tables(spec).gap_fraction_max
+            b = BLOCKS_PER_PACKET
+            lows = [min(azs[i * b : (i + 1) * b]) for i in range(n)]
+            highs = [
+                max(azs[i * b : (i + 1) * b]) + max(gaps[i * b : (i + 1) * b]) * fmax
+                for i in range(n)
+            ]
+            out._set_bounds(lows, highs)
+            return out
         raw = np.frombuffer(buffer, dtype=PACKET_DTYPE, count=n)
         blocks = raw["blocks"]
         az_raw = blocks["azimuth"]
@@ -401,7 +512,7 @@ class VelodyneDecoder:
         spec = self._account(raw["product_id"].tolist(), modes)
         dual_arr = mode == _DUAL
         az_i, gap_i = _block_gaps(az_raw, dual_arr)
-        return RawPackets(
+        out = RawPackets(
             buffer,
             n,
             spec,
@@ -411,6 +522,9 @@ class VelodyneDecoder:
             az_i.astype(np.float32),
             gap_i.astype(np.float32),
         )
+        highs = az_i.max(axis=1) + gap_i.max(axis=1) * _tables(spec).gap_fraction_max
+        out._set_bounds(az_i.min(axis=1).tolist(), highs.tolist())
+        return out
 
     def _account(self, products: list[int], modes: list[int]) -> ModelSpec:
         """The model for a batch of valid packets; counts mismatches and unknown modes."""
@@ -488,6 +602,7 @@ class _Tables:
         self.gap_fraction = spec.slot_gap_fraction.astype(np.float32).reshape(
             BLOCKS_PER_PACKET, RECORDS_PER_BLOCK
         )
+        self.gap_fraction_max = float(self.gap_fraction.max())
         self.az_offset = spec.slot_az_offset_cdeg.astype(np.float32)
         self.has_offsets = spec.max_azimuth_offset > 0.0
         self.last_firing_s = (float(spec.slot_time_s[0].max()), float(spec.slot_time_s[1].max()))
@@ -660,9 +775,9 @@ def _block_gaps(
     return az, gap
 
 
-def _block_gaps_py(azimuths: list[int], dual: list[bool]) -> tuple[F32Array, F32Array]:
-    """``_block_gaps`` for a few packets in plain ints (the same integers), as float32."""
-    az = [0 if a == 36000 else a for a in azimuths]
+def _block_gaps_py(azimuths: list[int], dual: list[bool]) -> tuple[list[int], list[int]]:
+    """``_block_gaps`` for a few packets in plain ints (the same integers)."""
+    az = [0 if a == 36000 else a for a in azimuths] if 36000 in azimuths else azimuths
     gaps: list[int] = []
     for i, is_dual in enumerate(dual):
         a = az[i * BLOCKS_PER_PACKET : (i + 1) * BLOCKS_PER_PACKET]
@@ -675,18 +790,19 @@ def _block_gaps_py(azimuths: list[int], dual: list[bool]) -> tuple[F32Array, F32
             d = [(y - x) % 36000 for x, y in itertools.pairwise(a)]
             d.append(d[-1])
             gaps.extend(d)
-    both = np.array(az + gaps, dtype=np.float32).reshape(2, len(dual), BLOCKS_PER_PACKET)
-    return both[0], both[1]
+    return az, gaps
 
 
-def _interpolate(az: F32Array, gap: F32Array, tab: _Tables) -> F32Array:
+def _interpolate(az: F32Array, gap: F32Array, tab: _Tables, no_wrap: bool = False) -> F32Array:
     """Per record, the rotor azimuth at its firing (0.01 deg, float32, in [0, 36000)).
 
     Float32 arithmetic: float64 and float modulo cost several times more, for
-    precision far below the sensor's 0.01 deg.
+    precision far below the sensor's 0.01 deg. ``no_wrap``: the caller knows that no
+    value reaches 36000 (the wrap would change nothing).
     """
     faz = az[:, :, None] + gap[:, :, None] * tab.gap_fraction
-    np.subtract(faz, _F36000, out=faz, where=faz >= _F36000)
+    if not no_wrap:
+        np.subtract(faz, _F36000, out=faz, where=faz >= _F36000)
     flat: F32Array = faz.reshape(-1)
     return flat
 

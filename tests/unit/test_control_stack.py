@@ -1,0 +1,28 @@
+"""ControlStack wiring: the sectors it asks the assembler for."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from firmware_host.config import default_sim_config
+from firmware_host.control_stack import SAFETY_SECTOR, ControlStack
+
+
+def test_safety_sector_covers_the_parallax_of_near_points() -> None:
+    cfg = default_sim_config()
+    stack = ControlStack(cfg)
+    lo, hi = stack.sectors[SAFETY_SECTOR]
+    cone_lo, cone_hi = stack.safety.cone
+    mx, my = cfg.lidar.mount_x, cfg.lidar.mount_y
+    # Every point the sensor can return (range >= range_min from the sensor) whose
+    # robot-frame angle lies in the cone must have a robot-frame-equivalent sensor
+    # bearing (its direction from the sensor) inside the requested sector.
+    for r in np.linspace(cfg.lidar.range_min, 5.0, 50):
+        for psi in np.linspace(-math.pi, math.pi, 721):  # bearing from the sensor
+            x, y = mx + r * math.cos(psi), my + r * math.sin(psi)
+            robot_angle = math.atan2(y, x)
+            if cone_lo <= robot_angle <= cone_hi:
+                assert lo - 1e-9 <= psi <= hi + 1e-9, (r, math.degrees(psi))
+    assert lo < cone_lo and hi > cone_hi
