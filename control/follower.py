@@ -30,7 +30,58 @@ Why these signs:
   distance: while the line is a blend of the two walls it tilts toward the farther front
   wall, so ``d`` first *grows* (with the report's gains the car swings toward the
   followed wall) and falls below the desired distance only when the front wall is about
-  ``1.2 * distance`` ahead, where the turn away starts. The scenario suite checks this.
+  ``1.2 * distance`` ahead, where the turn away starts. That is too late for the
+  hallway's 90-degree corners at 0.5 m; see "Steep lines" below for what takes them.
+
+Steep lines (corners)
+---------------------
+The law above reads ``d`` as the car's *lateral* distance to the wall, which holds only
+while the line is nearly parallel to the heading. At a corner the line rotates onto the
+front wall and ``d`` becomes the distance *ahead*: it is large (the front wall is far
+before the turn starts) and the ``kp * e`` term then commands a hard turn TOWARD the
+followed side, into the corner. That was the seed suite's corner collisions: following
+the right (outer) wall into the hallway's left corner, the line's slope reached 1.1
+(48 deg) with ``d = 1.38`` at 0.5 m/s, and the command was a full right turn
+(``-(2.9 * 0.88) + 0.1 * 1.1 = -2.4`` rad, clamped) straight into the corner; one scan
+later the line was the front wall (``nx = 0.99``, ``m = -8.4``) and it still said right.
+
+So the follower also evaluates the line in its own frame. ``chi`` is the angle between
+the heading and the wall's direction, measured toward the wall (``chi = atan2(nx,
+sigma * ny)``: 0 parallel, > 0 heading toward the wall, 90 deg for a wall straight
+ahead, exact for any orientation, no sign flip when the foot of the perpendicular
+crosses straight ahead). The heading law steers to bring ``chi`` to a reference angle
+set by the distance error:
+
+    K       = kd * speed + kslope          (the small-angle gain of the PD law on chi,
+                                            since e_dot = -v sin(chi) when parallel)
+    chi_ref = clamp(kp * e / K, -approach_max, +approach_max)
+    delta_h = -sigma * K * (chi - chi_ref)
+
+For small ``chi`` this is the report's law with ``e_dot`` replaced by ``-v sin(chi)``.
+The command is the report's ``delta`` while ``|chi| <= steep_lo_deg`` and ``delta_h``
+beyond ``steep_hi_deg``, blended linearly between; the report's law, its measured
+``e_dot`` and its gains are unchanged on a wall beside the car.
+
+Three more guards, each from a seed-suite failure:
+
+- **Turn-in floor** (``corner_weight``): the car turns away from the followed side at
+  least ``max_steering * w``, with ``w`` 1 once the heading crosses the line within
+  ``distance + R + corner_margin + speed * corner_lead`` (``R = wheelbase /
+  tan(max_steering)``, 0.92 m) and ramping to 0 over ``corner_ramp`` beyond. The
+  tightest turn ends ``distance`` from a front wall only if it starts ``distance + R``
+  before it; the blended line alone turned in too late at 0.5 m (the car stopped
+  0.3 m short of the front wall in ``sharp_right_v0.5_d0.5``).
+- **Outside corners** (``side_support``): the steep-line rules apply only while the
+  followed wall is beside the car (a kept point within ``side_window`` of abeam). Past
+  an outside corner the sector sees only the next corridor's far wall; turning away
+  from it sent the car back into the corner it had passed (``sharp_left_v0.5_d1``).
+  Without the wall beside, the report's law (too far: toward the followed side) turns.
+- **Poor lines and jumps**: a line with an RMS residual above ``max_residual`` is two
+  walls blended (1 m seen past an outside corner at 1 m/s); with no wall beside the
+  car the follower holds its last command for up to ``max_hold`` such scans. ``|e_dot|`` is bounded by
+  ``max_rate_factor * speed + 0.1`` (a distance cannot change faster than the car
+  moves; a faster change is the line jumping between walls) and the slope term uses
+  ``m`` clamped to ``slope_cap`` (a near-perpendicular line has ``|m|`` up to 100).
 
 Gains: ``kp = p1 = 2.9``, ``kd = p2 = 2``, ``kslope = p3 = 0.1`` (the report's tuning).
 
@@ -62,7 +113,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from control.messages import Drive, LaserScan
+from control.messages import Drive, FloatArray, LaserScan
 from control.scan_filter import FilterParams, ScanFilter, SectorPoints, Side
 from control.wall_fit import FIT_METHODS, FitParams, WallLine, fit_wall
 
@@ -73,8 +124,9 @@ SPEED_SCHEDULES: tuple[str, ...] = ("none", "steering", "curvature")
 class FollowerParams:
     """Follower settings; names match ``[follower]`` in ``firmware_host/config.py``.
 
-    ``max_steering`` maps from ``[limits] max_steering``. ``max_gap`` and ``ransac_seed``
-    are internal.
+    ``max_steering`` maps from ``[limits] max_steering``. ``max_gap``, ``ransac_seed``,
+    ``steep_lo_deg``, ``steep_hi_deg`` and ``approach_max_deg`` are internal (the
+    module doc's steep-line law).
     """
 
     side: str = "right"
@@ -96,6 +148,20 @@ class FollowerParams:
     max_steering: float = 0.34
     max_gap: float = 0.5  # s; a longer gap between estimates resets the derivative
     ransac_seed: int = 0
+    steep_lo_deg: float = 15.0  # |chi| up to this: the report's law alone
+    steep_hi_deg: float = 35.0  # |chi| from this: the heading law alone
+    approach_max_deg: float = 30.0  # the steepest angle the heading law approaches a wall at
+    steep_near: float = 1.0  # m past ``distance``: a steep line this near gets the heading law
+    steep_far: float = 2.0  # m past ``distance``: a steep line this far gets the report's law
+    wrong_side_deg: float = 20.0  # chi beyond 90 deg + this: a wall ahead on the other side
+    corner_margin: float = 0.3  # m added to distance + turning radius: the last turn-in point
+    corner_ramp: float = 0.4  # m before that the turn away starts to build up
+    corner_lead: float = 0.4  # s of travel added to the turn-in point (scan, latency, servo)
+    side_window: float = 1.0  # m; kept points this near abeam (|x|) count as the side wall
+    max_residual: float = 0.25  # m RMS; a worse line is two walls blended: hold the command
+    max_hold: int = 3  # consecutive poor lines held at most
+    slope_cap: float = 1.0  # |m| the slope term uses (45 deg)
+    max_rate_factor: float = 1.5  # |e_dot| <= this * speed (+0.1 m/s); beyond is a line jump
 
     def __post_init__(self) -> None:
         if self.side not in ("left", "right"):
@@ -130,6 +196,101 @@ def scheduled_speed(steering: float, p: FollowerParams) -> float:
     return v
 
 
+def wall_angle(line: WallLine, side: str) -> float:
+    """``chi``: the heading's angle to the wall, toward the wall positive (rad, (-pi, pi]).
+
+    0 when parallel, ``pi/2`` for a wall straight ahead, from the normal form (exact for
+    any orientation).
+    """
+    sigma = 1.0 if side == "left" else -1.0
+    return math.atan2(line.nx, sigma * line.ny)
+
+
+def _ramp(x: float, lo: float, hi: float) -> float:
+    """0 at ``x <= lo``, 1 at ``x >= hi``, linear between."""
+    if x <= lo:
+        return 0.0
+    if x >= hi:
+        return 1.0
+    return (x - lo) / (hi - lo)
+
+
+def steep_weight(line: WallLine, p: FollowerParams) -> float:
+    """The heading law's share of the command, 0 to 1 (module doc, steep lines).
+
+    1 for a line steeper than ``steep_hi_deg`` within ``distance + steep_near``; 0 for a
+    line within ``steep_lo_deg`` of parallel or farther than ``distance + steep_far``.
+    """
+    chi = abs(math.degrees(wall_angle(line, p.side)))
+    steep = _ramp(chi, p.steep_lo_deg, p.steep_hi_deg)
+    if steep == 0.0:
+        return 0.0
+    near = 1.0 - _ramp(line.distance, p.distance + p.steep_near, p.distance + p.steep_far)
+    return steep * near
+
+
+def side_support(x: FloatArray, y: FloatArray, p: FollowerParams) -> bool:
+    """Whether the followed wall is beside the car: a kept point within ``side_window``
+    of abeam (``|x|``) on the followed side, between 0.1 m and ``distance + 1`` out.
+
+    Past a corner the followed wall turned away from (an outside corner), the wall
+    beside is gone and the sector sees only the next corridor's far wall ahead: that
+    steep line is not a wall to turn away from, so the steep-line rules are off and
+    the report's law (too far: turn toward the followed side) takes the corner.
+    """
+    lateral = p.sigma * y
+    near = (np.abs(x) <= p.side_window) & (lateral >= 0.1) & (lateral <= p.distance + 1.0)
+    return bool(np.any(near))
+
+
+def crossing_distance(line: WallLine, side: str) -> float:
+    """How far ahead (m, robot frame) the heading crosses the line; inf if it never does
+    or the line is a wall ahead on the side opposite ``side`` (see ``heading_law``)."""
+    if line.nx <= 1e-9:
+        return math.inf
+    return line.distance / line.nx
+
+
+def corner_weight(line: WallLine, p: FollowerParams) -> float:
+    """0..1: how much of ``max_steering`` the car must turn away from the followed side.
+
+    The car can just turn parallel to a wall it heads into, ending ``distance`` from it,
+    if it turns in while the crossing point (``crossing_distance``) is at least
+    ``distance + R`` ahead, ``R = wheelbase / tan(max_steering)`` its tightest radius.
+    The weight is 1 from ``distance + R + corner_margin + speed * corner_lead`` in (the
+    lead covers the scan period, the latency and the servo's slew at speed) and ramps
+    to 0 over ``corner_ramp`` beyond. Lines within ``steep_lo_deg`` of parallel and walls ahead on
+    the other side (``chi`` beyond ``90 + wrong_side_deg``) give 0.
+    """
+    chi = math.degrees(wall_angle(line, p.side))
+    if chi <= p.steep_lo_deg or chi > 90.0 + p.wrong_side_deg:
+        return 0.0
+    if p.max_steering <= 0.0:
+        return 0.0
+    radius = p.wheelbase / math.tan(min(p.max_steering, 1.5))
+    inner = p.distance + radius + p.corner_margin + max(p.speed, 0.0) * p.corner_lead
+    return 1.0 - _ramp(crossing_distance(line, p.side), inner, inner + p.corner_ramp)
+
+
+def heading_law(line: WallLine, e: float, p: FollowerParams) -> float:
+    """``delta_h = -sigma * K * (chi - chi_ref)`` (module doc, steep lines), unclamped.
+
+    A line with ``chi`` beyond ``90 + wrong_side_deg`` is a wall ahead whose foot lies
+    on the side opposite the followed one (past a corner the followed wall turned away
+    from, the next corridor's far wall): it is the opposite side's wall, so the car
+    turns away from it, toward the followed side, ``sigma * K * (180 deg - chi)``.
+    """
+    k = p.kd * max(p.speed, 0.0) + p.kslope
+    if k <= 0.0:
+        return 0.0
+    chi = wall_angle(line, p.side)
+    if abs(chi) > math.radians(90.0 + p.wrong_side_deg):
+        return p.sigma * k * (math.pi - abs(chi))
+    lim = math.radians(p.approach_max_deg)
+    chi_ref = min(max(p.kp * e / k, -lim), lim)
+    return -p.sigma * k * (chi - chi_ref)
+
+
 class WallFollower:
     """The PD(+I) wall follower. One instance per run; not thread-safe (one event loop).
 
@@ -154,9 +315,14 @@ class WallFollower:
         self.integral = 0.0
         self.last_drive: Drive | None = None
         self._last_stamp: float | None = None
+        #: Whether the last scan had the followed wall beside the car (``side_support``);
+        #: ``None`` (unknown, e.g. ``step`` on a line fitted elsewhere) counts as yes.
+        self.side_support: bool | None = None
         self.estimates = 0
         self.no_estimate = 0
         self.saturated = 0
+        self.held = 0  # steps that held the last command on a poor line (max_residual)
+        self._held_run = 0
 
     @property
     def _side(self) -> Side:
@@ -178,6 +344,7 @@ class WallFollower:
         """Filter and fit one scan; ``None`` (counted) when there is no estimate."""
         pts = self.filter(scan)
         self.points = pts
+        self.side_support = None if pts is None else side_support(pts.x, pts.y, self.params)
         line = None
         if pts is not None:
             line = fit_wall(
@@ -201,9 +368,23 @@ class WallFollower:
         t = line.stamp
         dt = None if self._last_stamp is None else t - self._last_stamp
         usable = dt is not None and 0.0 < dt <= p.max_gap and self.error is not None
+        poor = line.residual_std > p.max_residual and self.side_support is not True
+        if poor and self.last_drive is not None and self._held_run < p.max_hold:
+            # Not a wall: past an outside corner the fit blends the next corridor's far
+            # wall with the new inner wall (RMS residual up to 1 m seen at 1 m/s) and
+            # its distance jumps. Keep turning as before for at most max_hold scans, and
+            # only with no wall beside the car: a person beside or ahead also spoils the
+            # fit, and holding a turn then swerved the car (person_dancing).
+            self.held += 1
+            self._held_run += 1
+            return self.last_drive
+        self._held_run = 0
         if usable:
             assert dt is not None and self.error is not None
-            self.error_rate = (e - self.error) / dt
+            # The distance to a wall cannot change faster than the car moves; a faster
+            # change is the line jumping between walls (a corner), not motion.
+            lim = p.max_rate_factor * max(p.speed, 0.0) + 0.1
+            self.error_rate = min(max((e - self.error) / dt, -lim), lim)
         else:
             self.error_rate = 0.0
         self._last_stamp = t
@@ -211,7 +392,17 @@ class WallFollower:
         sigma = p.sigma
         m = line.m
         unclamped = sigma * (p.kp * e + p.kd * self.error_rate + p.ki * self.integral)
-        unclamped += p.kslope * m
+        # The slope term is a small-angle heading term: a line near perpendicular has
+        # |m| up to max_slope (100), which would swamp the rest (module doc).
+        unclamped += p.kslope * min(max(m, -p.slope_cap), p.slope_cap)
+        if self.side_support is not False:
+            beta = steep_weight(line, p)
+            if beta > 0.0:
+                unclamped = (1.0 - beta) * unclamped + beta * heading_law(line, e, p)
+            # The turn-in floor: never turn away less than the corner needs (module doc).
+            away = -sigma * p.max_steering * corner_weight(line, p)
+            if away * sigma < 0.0 and unclamped * sigma > away * sigma:
+                unclamped = away
         if p.ki > 0.0 and usable:
             assert dt is not None
             # Conditional integration: do not wind up further while saturated that way.

@@ -19,9 +19,31 @@ Per scan (``SafetyController.update``):
    otherwise hide that object, since the object's points then lie on the line. The cost
    is that near a corner the front wall is not filtered and can stop the car if it is
    within the stop distance.
+
+   Two guards keep that filter from hiding what the car is about to hit (the seed
+   suite's ``wall_head_on``: approaching a closed corridor end, the follower's line in
+   its [-90, +30] deg sector rotated onto the end wall, eq. 2.3 then dropped every cone
+   point as "the followed wall" and the car drove into it):
+
+   - the line is used only when it is nearly parallel to the heading, its direction
+     within ``wall_max_angle_deg`` of the x axis (``|nx| <= sin(wall_max_angle_deg)``):
+     a steep line ahead is an obstacle (the front wall), not the wall beside the car;
+   - a point inside the footprint corridor (step 4) whose clearance is below the stop
+     distance is never dropped, whatever the line: that point *is* in the car's path
+     within the distance it needs to stop.
+
+   What the report wanted the filter for, the followed wall seen across the cone when
+   the car turns near it, is still dropped beyond the stop distance, where its points
+   could otherwise only feed the TTC rule.
 4. **Footprint.** A point matters only inside the car's straight swept corridor,
    ``|y| <= half_width + corridor_margin``; its clearance is measured from the front
-   bumper, ``x - front_offset`` (clipped at 0). These are the "kept" points.
+   bumper, ``x - (lidar_x + front_offset)`` (clipped at 0). These are the "kept" points.
+   The scan is in the robot frame, whose origin is the rear axle (the assembler applies
+   the mount pose), and ``front_offset`` is measured from the LIDAR (``[safety]``), so
+   the LIDAR's own position ``lidar_x`` (``lidar.mount_x``) is added: without it the
+   clearance read ``mount_x`` (0.275 m on the simulated car) too long, the car stopped
+   that much late, and a small obstacle then fell below ``range_min`` and was released
+   (the seed suite's ``water_bottle``).
 5. **Criteria.** STOP when a kept point's clearance is below
    ``stop_distance(v) = v^2 / (2 * brake_decel) + v * latency + margin``, or when its
    instantaneous time to collision ``r_b / max(v * cos(theta), 0)`` is below
@@ -45,6 +67,9 @@ obstacle triggered STOP within ``blind_band`` of ``range_min``, leaving STOP als
 evidence: at least ``blind_min_returns`` valid returns in the corridor (the beams see
 past where the obstacle was). In open space with nothing behind the obstacle the car
 therefore stays in STOP; teleop (higher priority) still drives it.
+
+The blind-zone test uses the range from the LIDAR, ``hypot(x - lidar_x, y - lidar_y)``,
+the distance ``range_min`` applies to, not the range from the robot origin.
 
 Safety takes all geometry in the robot frame and never reads a clock.
 """
@@ -90,8 +115,9 @@ class SafetyReason(str, Enum):
 class SafetyParams:
     """Safety settings; names match ``[safety]`` in ``firmware_host/config.py``.
 
-    ``outlier_k``, ``wall_max_age``, ``wall_max_residual``, ``speed_policy``, ``blind_band``
-    and ``blind_min_returns`` are internal (see the module doc).
+    ``outlier_k``, ``wall_max_age``, ``wall_max_residual``, ``wall_max_angle_deg``,
+    ``speed_policy``, ``blind_band`` and ``blind_min_returns`` are internal (see the
+    module doc); ``lidar_x`` and ``lidar_y`` map from ``lidar.mount_x`` / ``mount_y``.
     """
 
     cone_deg: float = 40.0
@@ -108,6 +134,9 @@ class SafetyParams:
     outlier_k: float = 0.0
     wall_max_age: float = 0.3
     wall_max_residual: float = 0.08
+    wall_max_angle_deg: float = 30.0
+    lidar_x: float = 0.0  # m; the LIDAR's position in the scan's (robot) frame
+    lidar_y: float = 0.0
     speed_policy: str = "max"
     blind_band: float = 0.1
     blind_min_returns: int = 3
@@ -119,17 +148,36 @@ class SafetyParams:
             raise ValueError(f"brake_decel must be > 0, got {self.brake_decel!r}")
 
 
+def bumper_x(p: SafetyParams) -> float:
+    """The front bumper's x in the scan's (robot) frame: ``lidar_x + front_offset``."""
+    return p.lidar_x + p.front_offset
+
+
 def stop_distance(speed: float, p: SafetyParams) -> float:
     """``v^2/(2 a_brake) + v t_latency + margin`` in m (clearance from the bumper)."""
     v = max(speed, 0.0)
     return v * v / (2.0 * p.brake_decel) + v * p.latency + p.margin
 
 
+def wall_line_usable(line: WallLine | None, stamp: float, p: SafetyParams) -> bool:
+    """Whether ``line`` may filter the cone scan stamped ``stamp`` (module doc, step 3).
+
+    Fresh (within ``wall_max_age``), tight (residual within ``wall_max_residual``) and
+    nearly parallel to the heading (within ``wall_max_angle_deg``): a steep line ahead
+    is the wall the car drives into, not the one beside it.
+    """
+    if line is None or not abs(stamp - line.stamp) <= p.wall_max_age:
+        return False
+    if not line.residual_std <= p.wall_max_residual:
+        return False
+    return abs(line.nx) <= math.sin(math.radians(p.wall_max_angle_deg))
+
+
 def footprint_edge(angles: FloatArray, front_offset: float, half_width: float) -> FloatArray:
     """Distance from the LIDAR to the car's rectangular front outline along each beam.
 
-    The LIDAR is at the origin; the outline is the bumper ``x = front_offset`` and the
-    sides ``|y| = half_width``. Beams pointing backward get the side distance (or 0).
+    The beams start at the scan's origin (inside the car); the outline is the bumper
+    ``x = front_offset`` and the sides ``|y| = half_width``. Beams pointing backward get the side distance (or 0).
     """
     c = np.cos(angles)
     s = np.abs(np.sin(angles))
@@ -249,21 +297,21 @@ class SafetyController:
         n_corridor_valid = int(np.count_nonzero(in_corridor))
         keep = in_corridor
         n_wall = 0
-        if (
-            wall_line is not None
-            and abs(stamp - wall_line.stamp) <= p.wall_max_age
-            and wall_line.residual_std <= p.wall_max_residual
-        ):
+        d_stop = stop_distance(v, p)
+        front = bumper_x(p)
+        if wall_line_usable(wall_line, stamp, p):
+            assert wall_line is not None
             # Move the line into this scan's frame: the car went v*dt forward since.
             c = wall_line.distance - wall_line.nx * v * (stamp - wall_line.stamp)
             on_wall = np.abs(wall_line.nx * x + wall_line.ny * y - c) < p.wall_tolerance
+            # Never drop what is in the path within the stop distance (module doc, 3).
+            on_wall &= ~(in_corridor & (x - front < d_stop))
             n_wall = int(np.count_nonzero(on_wall & in_corridor))
             keep = keep & ~on_wall
         kx, ky, kr, ka = x[keep], y[keep], r[keep], a[keep]
-        clearance = np.maximum(kx - p.front_offset, 0.0)
-        d_stop = stop_distance(v, p)
+        clearance = np.maximum(kx - front, 0.0)
         closing = v * np.cos(ka)
-        rb = np.maximum(kr - footprint_edge(ka, p.front_offset, p.half_width), 0.0)
+        rb = np.maximum(kr - footprint_edge(ka, front, p.half_width), 0.0)
         with np.errstate(divide="ignore", invalid="ignore"):
             ttc = np.where(closing > 0.0, rb / np.where(closing > 0.0, closing, 1.0), np.inf)
 
@@ -301,8 +349,9 @@ class SafetyController:
         elif np.any(too_soon):
             reason = SafetyReason.TTC
         if reason is not None:
-            hits = kr[too_close | too_soon]
-            if float(hits.min()) < float(scan.range_min) + p.blind_band:
+            hit = too_close | too_soon
+            sensor_range = np.hypot(kx[hit] - p.lidar_x, ky[hit] - p.lidar_y)
+            if float(sensor_range.min()) < float(scan.range_min) + p.blind_band:
                 self._blind = True
             self._clear_since = None
             return verdict(SafetyState.STOP, reason)

@@ -13,11 +13,22 @@ Clean-up, in order:
    ``min(scan.range_max, FilterParams.range_cap)``. The cap keeps every later sum of
    squares finite even for a scan whose ``range_max`` is ``inf``; no LIDAR on a car
    returns kilometres.
-2. Drop outliers: ranges farther than ``outlier_k * MAD`` from the sector's median
-   range, with MAD the (unscaled) median absolute deviation, floored at ``mad_floor``
-   so a sector of nearly equal ranges does not reject millimetre noise.
-   ``outlier_k <= 0`` disables this step (the safety controller's default, because a
-   small near object *is* an outlier against the far background it stands in front of).
+2. Drop spikes: ranges farther than ``outlier_k * MAD`` from the median of their
+   ``mad_window`` neighbouring bins (a running median along the scan), with MAD the
+   (unscaled) median of those deviations over the sector, floored at ``mad_floor`` so a
+   sector of nearly equal ranges does not reject millimetre noise. ``outlier_k <= 0``
+   disables this step (the safety controller's default, because a small near object
+   *is* an outlier against the far background it stands in front of).
+
+   Why a running median and not the sector's median range: a wall seen obliquely spans
+   a wide band of ranges on its own, and at a corner the sector holds two walls at very
+   different ranges. Against the sector's median, whichever wall had fewer bins was
+   "outliers": following the inner wall at 0.5 m toward a corner where it ends, the
+   far front wall (3.7 m) took the majority 1.5 m before the corner, the global filter
+   then dropped 214 of the 294 side-wall points, the fit jumped onto the front wall and
+   the car turned into the wall's end (the seed suite's ``sharp_left_v0.5_d0.5``). The
+   running median removes what the step is for, isolated returns far from their
+   neighbours (holes, garbage, multipath spikes), and keeps every wall.
 3. Convert to robot-frame ``x = r cos(theta)``, ``y = r sin(theta)``.
 4. A side filter (``ScanFilter.for_side``) also drops points more than
    ``opposite_margin`` across the car's centreline on the side *opposite* the followed
@@ -58,6 +69,7 @@ class FilterParams:
     outlier_k: float = 3.0
     min_points: int = 8
     mad_floor: float = 0.02  # m; below this the spread is sensor noise, not structure
+    mad_window: int = 11  # bins in the running median (odd); spikes up to half of it go
     range_cap: float = 1000.0  # m; hard upper bound whatever the scan's range_max says
     opposite_margin: float = 0.5  # m; side filters only, see step 4 (inf disables)
 
@@ -137,12 +149,29 @@ def valid_mask(ranges: FloatArray, range_min: float, range_max: float) -> BoolAr
     return m
 
 
-def mad_inliers(ranges: FloatArray, k: float, floor: float) -> BoolArray:
-    """Ranges within ``k * max(MAD, floor)`` of their median; all True when ``k <= 0``."""
+def running_median(values: FloatArray, window: int) -> FloatArray:
+    """The median of each value's ``window`` neighbours (itself in the middle; the ends
+    are mirrored)."""
+    h = max(int(window) // 2, 0)
+    if h == 0 or values.size < 2:
+        same: FloatArray = values.copy()
+        return same
+    padded = np.pad(values, h, mode="reflect" if values.size > h else "edge")
+    windows = np.lib.stride_tricks.sliding_window_view(padded, 2 * h + 1)
+    med: FloatArray = np.median(windows, axis=1)
+    return med
+
+
+def mad_inliers(ranges: FloatArray, k: float, floor: float, window: int = 11) -> BoolArray:
+    """Ranges within ``k * max(MAD, floor)`` of the running median of their ``window``
+    neighbours (bin order), MAD the median of those deviations; all True when
+    ``k <= 0`` (see the module doc, step 2)."""
     if k <= 0.0 or ranges.size == 0:
         return np.ones(ranges.size, dtype=bool)
-    med = float(np.median(ranges))
-    dev = np.abs(ranges - med)
+    if window <= 1:  # the sector's median range (the original rule)
+        dev = np.abs(ranges - float(np.median(ranges)))
+    else:
+        dev = np.abs(ranges - running_median(ranges, window))
     mad = max(float(np.median(dev)), floor)
     keep: BoolArray = dev <= k * mad
     return keep
@@ -160,7 +189,7 @@ def extract_points(scan: LaserScan, lo: float, hi: float, params: FilterParams) 
     ok = valid_mask(ranges, rmin, rmax)
     ranges, angles = ranges[ok], angles[ok]
     n_valid = int(ranges.size)
-    keep = mad_inliers(ranges, params.outlier_k, params.mad_floor)
+    keep = mad_inliers(ranges, params.outlier_k, params.mad_floor, params.mad_window)
     ranges, angles = ranges[keep], angles[keep]
     return SectorPoints(
         ranges=ranges,

@@ -198,7 +198,7 @@ class FollowerConfig:
     speed: float = setting(1.0, "m/s, cruise speed", min=0.0, max=10.0)
     sector_deg: float = setting(120.0, "deg, width of the side sector", min=30.0, max=180.0)
     outlier_k: float = setting(
-        3.0, "drop ranges beyond k*MAD of the sector's median", min=0.5, max=20.0
+        3.0, "drop range spikes beyond k*MAD from their neighbours' median", min=0.5, max=20.0
     )
     min_points: int = setting(8, "fewer kept points than this is 'no estimate'", min=2, max=1000)
     fit: str = setting("huber", "line fit", choices=("lsq", "huber", "ransac"))

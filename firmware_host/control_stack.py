@@ -48,7 +48,11 @@ def safety_params(cfg: Config) -> SafetyParams:
     ``safety.stale_age`` state the same rule; the stricter of the two applies.
     """
     p: SafetyParams = _pick(
-        SafetyParams, cfg.safety, stale_age=min(cfg.safety.stale_age, cfg.lidar.timeout)
+        SafetyParams,
+        cfg.safety,
+        stale_age=min(cfg.safety.stale_age, cfg.lidar.timeout),
+        lidar_x=cfg.lidar.mount_x,
+        lidar_y=cfg.lidar.mount_y,
     )
     return p
 
@@ -98,8 +102,20 @@ class ControlStack:
 
     @property
     def sectors(self) -> dict[str, tuple[float, float]]:
-        """The robot-frame sectors (rad) the follower and safety need from the assembler."""
-        return {FOLLOWER_SECTOR: self.follower.sector, SAFETY_SECTOR: self.safety.cone}
+        """The robot-frame sectors (rad) the follower and safety need from the assembler.
+
+        The safety sector is the cone widened by the parallax of the LIDAR's offset
+        from the robot origin: a point near the car inside the cone (robot frame) is
+        seen at a larger sensor azimuth, and the sector must not close before the
+        rotor reaches it. The widening covers every point the sensor can return
+        (down to ``lidar.range_min``); safety still judges only its cone.
+        """
+        lo, hi = self.safety.cone
+        offset = math.hypot(self.cfg.lidar.mount_x, self.cfg.lidar.mount_y)
+        edge = max(abs(lo), abs(hi))
+        near = max(self.cfg.lidar.range_min, 1e-3)
+        widen = math.asin(min(1.0, offset * math.sin(edge) / near))
+        return {FOLLOWER_SECTOR: self.follower.sector, SAFETY_SECTOR: (lo - widen, hi + widen)}
 
     def on_side_scan(self, scan: LaserScan, now: float) -> Drive | None:
         """Follower step: submit to navigation; None (counted) when there is no wall estimate."""

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from control.safety import SafetyParams
 from firmware_host.cli import main
 from firmware_host.scenarios.metrics import METRIC_NAMES
 from firmware_host.scenarios.report import write_outputs
@@ -50,7 +51,10 @@ def test_summary_json_shape(quick: tuple[Path, dict[str, object]]) -> None:
             assert next(csv.reader(f)) == ["t", "x", "y", "yaw", "speed", "steering", "collided"]
     standing = next(e for e in doc["scenarios"] if e["name"] == "person_standing")
     assert standing["stops"] >= 1 and standing["collisions"] == 0
-    assert standing["reaction_time_s"] is not None
+    # reaction_time_s counts from the person entering the stop distance; None means the
+    # car stopped before that ever happened, so it must then have stayed clear of it.
+    margin = SafetyParams().margin
+    assert standing["reaction_time_s"] is not None or standing["min_clearance_m"] > margin
 
 
 @pytest.mark.slow

@@ -170,3 +170,70 @@ def test_params_are_validated() -> None:
         FollowerParams(fit="spline")
     with pytest.raises(ValueError):
         FollowerParams(speed_schedule="fast")
+
+
+def _normal_line(nx: float, ny: float, c: float, stamp: float = 0.0, res: float = 0.0) -> WallLine:
+    n = math.hypot(nx, ny)
+    nx, ny = nx / n, ny / n
+    m = -nx / ny if abs(ny) > 1e-9 else -math.copysign(100.0, nx)
+    return WallLine(m, c / ny if abs(ny) > 1e-9 else 0.0, c, nx, ny, 100, 100, res, "huber", stamp)
+
+
+def test_turns_away_from_a_front_wall_the_line_rotated_onto() -> None:
+    # sharp_right_v0.5_d0.5 (seed suite): following the right (outer) wall at 0.5 m into
+    # the hallway's left corner, the line rotated onto the front wall (slope 1.1 at
+    # d = 1.38 m, then nx = 0.99, m = -8.4 at d = 1.89 m): the report's law read d as a
+    # lateral distance, "too far", and turned hard RIGHT into the corner.
+    p = FollowerParams(side="right", distance=0.5, speed=0.5)
+    for nx, ny, c in ((0.746, -0.666, 1.377), (0.99, 0.12, 1.89), (0.97, -0.24, 1.2)):
+        f = WallFollower(p)
+        f.side_support = True  # the followed wall is beside the car (concave corner)
+        d = f.step(_normal_line(nx, ny, c))
+        assert d.steering > 0.1, (nx, ny, c, d.steering)  # left: away from the right wall
+    # Mirror: the left follower turns right.
+    f = WallFollower(FollowerParams(side="left", distance=0.5, speed=0.5))
+    assert f.step(_normal_line(0.99, -0.12, 1.89)).steering < -0.1
+
+
+def test_turns_into_a_corner_early_enough_from_a_scan() -> None:
+    # The right wall at 0.5 m meets a front wall 1.5 m ahead of the robot origin: to end
+    # up 0.5 m from it the car (tightest radius 0.325 / tan(0.34) = 0.92 m) must be
+    # turning left at full lock by now (0.5 + 0.92 = 1.42 m). The report's law still
+    # turned right here (the blended line's d is "too far").
+    for speed in (0.5, 1.0):
+        f = WallFollower(FollowerParams(side="right", distance=0.5, speed=speed))
+        d = f.update(make_scan(corner("right", 1.5, 0.5), noise=0.005, range_min=0.4))
+        assert d is not None and f.side_support
+        assert d.steering == pytest.approx(f.params.max_steering), speed
+
+
+def test_past_an_outside_corner_turns_toward_the_followed_side() -> None:
+    # sharp_left_v0.5_d1: the followed (inner) wall turned away and only the next
+    # corridor's far wall is seen, 2 m ahead: no wall beside the car, so the steep-line
+    # rules are off and the car keeps turning toward the followed side.
+    f = WallFollower(FollowerParams(side="left", distance=1.0, speed=0.5))
+    far_wall = [((2.0, -0.5), (2.0, 4.0))]
+    d = f.update(make_scan(far_wall, noise=0.005, range_min=0.4))
+    assert d is not None and f.side_support is False
+    assert d.steering > 0.1
+    # A wall ahead whose foot is on the other side (chi beyond 110 deg): turn away from
+    # it, toward the followed side, even with the wall beside the car.
+    g = WallFollower(FollowerParams(side="left", distance=0.5, speed=1.0))
+    g.side_support = True
+    assert g.step(_normal_line(0.825, -0.566, 1.3)).steering > 0.1
+
+
+def test_a_blended_line_holds_the_last_command_and_rates_are_bounded() -> None:
+    f = WallFollower(FollowerParams(side="left", distance=0.5, speed=1.0))
+    first = f.step(_normal_line(0.0, 1.0, 0.6, stamp=0.0))
+    # RMS residual 1 m past an outside corner (no wall beside): two walls blended.
+    f.side_support = False
+    assert f.step(_normal_line(0.7, -0.7, 0.57, stamp=0.1, res=1.0)) is first
+    assert f.held == 1
+    # With the wall beside the car (a person by it spoils the fit) it is not held.
+    f.side_support = True
+    assert f.step(_normal_line(0.7, -0.7, 0.57, stamp=0.15, res=1.0)) is not first
+    assert f.held == 1
+    # A line jump of 1 m in 0.1 s is not motion: the rate is bounded by 1.5 v + 0.1.
+    f.step(_normal_line(0.0, 1.0, 1.6, stamp=0.2))
+    assert f.error_rate == pytest.approx(1.6)

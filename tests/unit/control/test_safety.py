@@ -16,9 +16,12 @@ from control.safety import (
     SafetyParams,
     SafetyReason,
     SafetyState,
+    bumper_x,
     footprint_edge,
     stop_distance,
+    wall_line_usable,
 )
+from control.wall_fit import WallLine
 
 from .synth import Segment, box, make_scan, rotated_wall, wall
 
@@ -105,33 +108,110 @@ def test_ignores_a_far_object_and_one_beside_the_path() -> None:
     assert s.n_cone > 0 and s.kept_x.size == 0
 
 
-def _wall_crossing(t: float) -> tuple[LaserScan, list[Segment]]:
-    # Following a right wall 0.4 m away while yawed 30 deg toward it: the wall crosses
-    # the corridor 0.45 m ahead of the bumper.
-    segs = [rotated_wall(-0.4, math.radians(-30.0))]
-    return make_scan(segs, stamp=t, range_min=0.4), segs
+def _wall_crossing(t: float, d: float = 0.4, yaw_deg: float = 30.0) -> LaserScan:
+    # Following a right wall d m away while yawed yaw_deg toward it: the wall crosses
+    # the corridor ahead (0.45 m ahead of the bumper for 0.4 m and 30 deg).
+    return make_scan([rotated_wall(-d, math.radians(-yaw_deg))], stamp=t, range_min=0.4)
 
 
-def test_ignores_points_on_the_followed_wall() -> None:
-    sc, t = _driving()
-    scan, _ = _wall_crossing(t)
+def _fitted(scan: LaserScan) -> WallLine:
     follower = WallFollower(FollowerParams(side="right", fit="lsq"))
     assert follower.update(scan) is not None
-    line = follower.line
-    assert line is not None
+    assert follower.line is not None
+    return follower.line
+
+
+def test_ignores_points_on_the_followed_wall_beyond_the_stop_distance() -> None:
+    sc, t = _driving()
+    # 0.6 m away, yawed 20 deg: the wall enters the corridor ~0.96 m ahead of the bumper.
+    scan = _wall_crossing(t, 0.6, 20.0)
+    line = _fitted(scan)
+    assert wall_line_usable(line, t, P)
     with_line = sc.update(scan, line, t, 1.0, True, 1.0)
     assert with_line.state is SafetyState.DRIVE
     assert with_line.n_wall_dropped > 0
-    # Without the line the same wall is an obstacle.
     bare = SafetyController(P)
     bare.state = SafetyState.DRIVE
     s = bare.update(scan, None, t, 1.0, True, 1.0)
-    assert s.state is SafetyState.STOP and s.reason is SafetyReason.OBSTACLE
+    assert s.state is SafetyState.DRIVE and s.kept_x.size > with_line.kept_x.size
     # A line from long ago is not trusted.
     old = SafetyController(P)
     old.state = SafetyState.DRIVE
     scan2 = _at(scan, t + 1.0)
-    assert old.update(scan2, line, t + 1.0, 1.0, True, 1.0).state is SafetyState.STOP
+    old.update(scan2, line, t + 1.0, 1.0, True, 1.0)
+    assert old.status.n_wall_dropped == 0
+
+
+def test_never_drops_the_followed_wall_inside_the_stop_distance() -> None:
+    # The seed suite's principle: a wall in the path within the stop distance stops the
+    # car whatever the follower's line says. 0.4 m away and yawed 30 deg toward it, the
+    # wall crosses the corridor 0.45 m ahead of the bumper (stop distance 0.475 m).
+    for d, yaw in ((0.4, 30.0), (0.35, 25.0)):
+        sc, t = _driving()
+        scan = _wall_crossing(t, d, yaw)
+        line = _fitted(scan)
+        s = sc.update(scan, line, t, 1.0, True, 1.0)
+        assert s.state is SafetyState.STOP and s.reason is SafetyReason.OBSTACLE, (d, yaw)
+        assert s.closest_clearance is not None and s.closest_clearance < s.stop_distance
+
+
+def _front_wall_line(x: float, stamp: float) -> WallLine:
+    # The follower's line rotated onto a wall straight ahead (normal form nx=1).
+    return WallLine(
+        100.0, -x * math.sqrt(1 + 100.0**2), x, 1.0, 0.0, 200, 200, 0.005, "huber", stamp
+    )
+
+
+def test_stops_for_a_wall_head_on_with_the_followers_line_on_it() -> None:
+    # wall_head_on: approaching the corridor's closed end, the follower's [-90, +30] deg
+    # sector fitted the end wall, and eq. 2.3 dropped every cone point as "the followed
+    # wall": the car drove into it. A steep line is an obstacle, never the wall beside.
+    sc, t = _driving()
+    segs = [((0.7, -1.2), (0.7, 1.2)), wall(-1.0), wall(1.2)]
+    scan = make_scan(segs, stamp=t, range_min=0.4)
+    follower = WallFollower(FollowerParams(side="right", distance=1.0))
+    follower.update(scan)
+    for line in (follower.line, _front_wall_line(0.7, t)):
+        assert line is not None
+        fresh = SafetyController(P)
+        fresh.state = SafetyState.DRIVE
+        s = fresh.update(scan, line, t, 1.0, True, 1.0)
+        assert s.state is SafetyState.STOP and s.reason is SafetyReason.OBSTACLE
+        assert s.n_wall_dropped == 0
+    # Beyond the stop distance a steep line is not used either.
+    far = make_scan([((3.0, -1.2), (3.0, 1.2)), wall(-1.0)], stamp=t, range_min=0.4)
+    assert not wall_line_usable(_front_wall_line(3.0, t), t, P)
+    s = sc.update(far, _front_wall_line(3.0, t), t, 1.0, True, 1.0)
+    assert s.state is SafetyState.DRIVE and s.n_wall_dropped == 0 and s.kept_x.size > 0
+
+
+def test_clearance_counts_from_the_bumper_ahead_of_the_lidar() -> None:
+    # The scan is in the robot frame (rear axle); the bumper is lidar_x + front_offset
+    # ahead. Without lidar_x the simulated car's clearance read 0.275 m long and it hit
+    # the water bottle (seed suite).
+    mounted = dataclasses.replace(P, lidar_x=0.275)
+    assert bumper_x(mounted) == pytest.approx(0.525)
+    x = 0.525 + 0.3  # 0.3 m ahead of the bumper: inside the 0.475 m stop distance
+    sc, t = _driving(mounted)
+    s = sc.update(_obstacle(x, t), None, t, 1.0, True, 1.0)
+    assert s.state is SafetyState.STOP
+    assert s.closest_clearance == pytest.approx(0.3, abs=0.01)
+    naive, t2 = _driving(P)
+    assert naive.update(_obstacle(x, t2), None, t2, 1.0, True, 1.0).state is SafetyState.DRIVE
+
+
+def test_blind_zone_uses_the_range_from_the_lidar() -> None:
+    mounted = dataclasses.replace(P, lidar_x=0.275)
+    sc, t = _driving(mounted)
+    # 0.45 m from the LIDAR (0.725 m from the robot origin): within range_min + blind_band.
+    s = sc.update(_obstacle(0.275 + 0.45, t), None, t, 0.3, True, 0.3)
+    assert s.state is SafetyState.STOP and s.blind_latched
+    # It goes below range_min and vanishes: nothing seen past it, so stay in STOP.
+    empty = make_scan([wall(3.0), wall(-3.0)], stamp=t, range_min=0.4, range_max=2.0)
+    for k in range(1, 15):
+        s = sc.update(_at(empty, t + k * DT), None, t + k * DT, 0.0, True, 0.3)
+        assert s.state is SafetyState.STOP
+    assert s.reason is SafetyReason.BLIND_ZONE
 
 
 def test_still_stops_for_an_object_in_front_of_the_followed_wall() -> None:

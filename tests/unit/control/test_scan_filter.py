@@ -143,3 +143,32 @@ def test_side_filter_drops_the_opposite_wall() -> None:
     assert kept is not None and float(kept.y.max()) > 1.1
     left = ScanFilter.for_side("left")(scan)
     assert left is not None and float(left.y.min()) >= -0.5
+
+
+def test_a_far_wall_with_more_bins_does_not_make_the_near_wall_outliers() -> None:
+    # sharp_left_v0.5_d0.5: the followed wall 0.5 m away ends 1.2 m ahead and the far
+    # wall 3.7 m ahead takes most of the sector's bins. Against the sector's median
+    # range (the old rule) the near wall was "outliers" and the fit jumped onto the far
+    # wall; the running median keeps both walls and drops only spikes.
+    segs = [((-1.0, 0.5), (1.2, 0.5)), ((3.7, -0.5), (3.7, 3.0))]
+    scan = make_scan(segs, noise=0.005, range_min=0.05)
+    lo, hi = side_sector_angles("left")
+    ranges = scan.ranges.copy()
+    spikes = np.flatnonzero(np.isfinite(ranges) & (scan.angles > lo) & (scan.angles < hi))[::25]
+    ranges[spikes] = 25.0
+    spiky = scan_from_ranges(
+        ranges, angle_min=scan.angle_min, angle_increment=scan.angle_increment, range_max=30.0
+    )
+    pts = extract_points(spiky, lo, hi, FilterParams(outlier_k=3.0))
+    near = np.abs(pts.y - 0.5) < 0.05
+    n_near = int(
+        np.count_nonzero(
+            np.isfinite(scan.ranges)
+            & (np.abs(scan.ranges * np.sin(scan.angles) - 0.5) < 0.05)
+            & (scan.angles >= lo)
+            & (scan.angles <= hi)
+        )
+    )
+    assert np.count_nonzero(near) >= 0.9 * n_near
+    assert np.count_nonzero(np.abs(pts.x - 3.7) < 0.05) > 50
+    assert not np.any(pts.ranges > 20.0)
