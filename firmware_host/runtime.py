@@ -253,6 +253,7 @@ class Runtime:
         # Benchmark hook: frame_hook(scan or None, write time) after every frame written.
         self.frame_hook: Callable[[LaserScan | None, float], None] | None = None
         self._cancel: anyio.CancelScope | None = None
+        self._vesc_waited = False  # the start-up wait for the VESC is over
         self._last_telemetry: object = None
         # Control-stack steps are numbered so replay can repeat them in this order.
         # Recording (all but the raw packets) is queued and done by the recorder task,
@@ -322,9 +323,12 @@ class Runtime:
         """Send the stop command, shielded from cancellation and bounded in time."""
         command: VescCommand = self.stack.zero_command()
         written: float | None = None
-        with anyio.CancelScope(shield=True), anyio.move_on_after(0.5) as scope:
-            # A start-up failure elsewhere (the LIDAR port) can come before the VESC's
-            # handshake: wait for it within the bound, so the zero still goes out.
+        # A start-up failure elsewhere (the LIDAR port) can come before the start-up wait
+        # for the VESC's handshake: then wait for it (up to the start-up bound), so the
+        # zero still goes out. Otherwise 0.5 s, so a stop stays fast.
+        first_connect = not self._vesc_waited and not self.vesc.connected
+        bound = min(self.startup_timeout, 3.0) if first_connect else 0.5
+        with anyio.CancelScope(shield=True), anyio.move_on_after(bound) as scope:
             await self.vesc.wait_connected()
             async with self._send_lock:
                 written = await self.vesc.send(command)
@@ -641,6 +645,7 @@ class Runtime:
             ) from exc
         with anyio.move_on_after(self.startup_timeout):
             await self.vesc.wait_connected()
+        self._vesc_waited = True
         if not self.vesc.connected:
             where = (
                 f"serial port {c.vesc.port}"
