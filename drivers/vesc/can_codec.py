@@ -17,7 +17,6 @@ The codec works on ``CanFrame`` tuples, so it does not depend on python-can.
 from __future__ import annotations
 
 import enum
-import math
 import struct
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -120,17 +119,8 @@ _I32_MIN, _I32_MAX = -(2**31), 2**31 - 1
 _I16_MIN, _I16_MAX = -(2**15), 2**15 - 1
 
 
-def _scaled(name: str, value: float, scale: float, lo: int, hi: int) -> int:
-    if not isinstance(value, (int, float)) or isinstance(value, bool):
-        raise TypeError(f"{name} must be a number, got {type(value).__name__}")
-    if not math.isfinite(value):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    wire = round(value * scale)
-    if not lo <= wire <= hi:
-        raise ValueError(
-            f"{name}={value!r} is outside the representable range [{lo / scale:g}, {hi / scale:g}]"
-        )
-    return wire
+# The same checked scaling as the serial payloads (one definition, in protocol).
+_scaled = protocol.scaled_int
 
 
 def _set_frame(

@@ -362,7 +362,8 @@ _PACK_I32 = struct.Struct(">Bi")
 _PACK_I16 = struct.Struct(">Bh")
 
 
-def _scaled(name: str, value: float, scale: float, lo: int, hi: int) -> int:
+def scaled_int(name: str, value: float, scale: float, lo: int, hi: int) -> int:
+    """``round(value * scale)`` checked to fit [lo, hi]; TypeError/ValueError name ``name``."""
     if not isinstance(value, (int, float)) or isinstance(value, bool):
         raise TypeError(f"{name} must be a number, got {type(value).__name__}")
     if not math.isfinite(value):
@@ -382,7 +383,7 @@ def _check_range(name: str, value: float, lo: float, hi: float) -> None:
 
 def encode_set_duty(duty: float) -> bytes:
     """COMM_SET_DUTY: duty cycle in [-1, 1], sent as i32 x 1e5."""
-    wire = _scaled("duty", duty, 1e5, _I32_MIN, _I32_MAX)
+    wire = scaled_int("duty", duty, 1e5, _I32_MIN, _I32_MAX)
     _check_range("duty", duty, -1.0, 1.0)
     return _PACK_I32.pack(CommPacketId.SET_DUTY, wire)
 
@@ -390,13 +391,13 @@ def encode_set_duty(duty: float) -> bytes:
 def encode_set_current(amps: float) -> bytes:
     """COMM_SET_CURRENT: motor current in A (negative reverses), i32 x 1e3."""
     return _PACK_I32.pack(
-        CommPacketId.SET_CURRENT, _scaled("current", amps, 1e3, _I32_MIN, _I32_MAX)
+        CommPacketId.SET_CURRENT, scaled_int("current", amps, 1e3, _I32_MIN, _I32_MAX)
     )
 
 
 def encode_set_current_brake(amps: float) -> bytes:
     """COMM_SET_CURRENT_BRAKE: brake current in A (>= 0), i32 x 1e3."""
-    wire = _scaled("brake current", amps, 1e3, _I32_MIN, _I32_MAX)
+    wire = scaled_int("brake current", amps, 1e3, _I32_MIN, _I32_MAX)
     # A brake current has no direction; a negative one is a caller error.
     _check_range("brake current", amps, 0.0, math.inf)
     return _PACK_I32.pack(CommPacketId.SET_CURRENT_BRAKE, wire)
@@ -404,17 +405,19 @@ def encode_set_current_brake(amps: float) -> bytes:
 
 def encode_set_rpm(erpm: float) -> bytes:
     """COMM_SET_RPM: electrical RPM (ERPM = mechanical RPM x pole pairs), i32."""
-    return _PACK_I32.pack(CommPacketId.SET_RPM, _scaled("erpm", erpm, 1.0, _I32_MIN, _I32_MAX))
+    return _PACK_I32.pack(CommPacketId.SET_RPM, scaled_int("erpm", erpm, 1.0, _I32_MIN, _I32_MAX))
 
 
 def encode_set_pos(deg: float) -> bytes:
     """COMM_SET_POS: motor position in degrees, i32 x 1e6 (so |deg| <= 2147.48)."""
-    return _PACK_I32.pack(CommPacketId.SET_POS, _scaled("position", deg, 1e6, _I32_MIN, _I32_MAX))
+    return _PACK_I32.pack(
+        CommPacketId.SET_POS, scaled_int("position", deg, 1e6, _I32_MIN, _I32_MAX)
+    )
 
 
 def encode_set_handbrake(amps: float) -> bytes:
     """COMM_SET_HANDBRAKE: handbrake current in A (>= 0), i32 x 1e3."""
-    wire = _scaled("handbrake current", amps, 1e3, _I32_MIN, _I32_MAX)
+    wire = scaled_int("handbrake current", amps, 1e3, _I32_MIN, _I32_MAX)
     _check_range("handbrake current", amps, 0.0, math.inf)
     return _PACK_I32.pack(CommPacketId.SET_HANDBRAKE, wire)
 
@@ -427,7 +430,7 @@ def encode_set_servo_pos(pos: float) -> bytes:
     reset the firmware's command timeout.
     """
     return _PACK_I16.pack(
-        CommPacketId.SET_SERVO_POS, _scaled("servo", pos, 1000.0, _I16_MIN, _I16_MAX)
+        CommPacketId.SET_SERVO_POS, scaled_int("servo", pos, 1000.0, _I16_MIN, _I16_MAX)
     )
 
 
@@ -619,10 +622,10 @@ def encode_values_reply(values: Values, *, include_status: bool | None = None) -
     with_status = v.has_status if include_status is None else include_status
 
     def i16(name: str, x: float, s: float) -> int:
-        return _scaled(name, x, s, _I16_MIN, _I16_MAX)
+        return scaled_int(name, x, s, _I16_MIN, _I16_MAX)
 
     def i32(name: str, x: float, s: float) -> int:
-        return _scaled(name, x, s, _I32_MIN, _I32_MAX)
+        return scaled_int(name, x, s, _I32_MIN, _I32_MAX)
 
     for name, x in (("fault_code", v.fault_code), ("controller_id", v.controller_id)):
         if not 0 <= x <= 255:
