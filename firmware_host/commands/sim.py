@@ -152,8 +152,15 @@ class StatusLine:
 
 def run(args: argparse.Namespace) -> int:
     """Run the simulated car and the runtime together; print the summary."""
+    from drivers.sim.world import WorldError, load_world
     from firmware_host.config import ConfigError
 
+    try:
+        # Check the world here: a bad name must not surface as a silent simulated car.
+        load_world(args.world)
+    except (WorldError, OSError, ValueError) as exc:
+        print(f"racecar sim: world {args.world!r}: {exc}", file=sys.stderr)
+        return 2
     try:
         base = load_config(args.config) if args.config else default_sim_config()
         stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
