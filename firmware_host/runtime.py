@@ -244,7 +244,6 @@ class Runtime:
         # fast_acquire: an uncontended acquire does not yield to the event loop, so a
         # command is not held back behind whatever else is ready (the next LIDAR batch).
         self._send_lock = anyio.Lock(fast_acquire=True)
-        self._last_scan_time: float | None = None
         self._stop_reason: str | None = None
         self.exit_code: int | None = None
         self.ready = anyio.Event()
@@ -353,7 +352,6 @@ class Runtime:
 
     def _route(self, scans: list[LaserScan]) -> None:
         for scan in scans:
-            self._last_scan_time = scan.stamp
             if scan.sector == FOLLOWER_SECTOR:
                 self._follower_slot.publish(scan)
             elif scan.sector == SAFETY_SECTOR:
