@@ -91,6 +91,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="directory of Velodyne .pcap captures (default tests/data/velodyne)",
     )
     parser.add_argument(
+        "--fuzz",
+        metavar="N",
+        type=int,
+        help="instead of the benchmarks, fuzz the Velodyne and VESC decoders with N cases "
+        "(e.g. 100000); exit 1 if anything but VelodyneDecodeError escapes",
+    )
+    parser.add_argument(
         "--workdir",
         metavar="DIR",
         type=Path,
@@ -120,8 +127,38 @@ def _hist_or_null(h: dict[str, Any] | None, error: str | None) -> tuple[Any, str
     return h, error
 
 
+def run_fuzz_command(n: int) -> int:
+    """``racecar bench --fuzz N``: print the counts and any escaped exception."""
+    import structlog
+
+    from firmware_host.bench.fuzz import run_fuzz
+    from firmware_host.logs import configure_logging
+
+    # The decoders log each kind of garbage once a second; the counts below say it all.
+    configure_logging("error", "console", stream=sys.stderr)
+    started = time.monotonic()
+    try:
+        res = run_fuzz(n)
+    finally:
+        structlog.reset_defaults()
+    took = time.monotonic() - started
+    print(
+        f"fuzz: {res.cases} cases in {took:.1f} s; Velodyne decodes {res.decoded}, "
+        f"rejected with VelodyneDecodeError {res.rejected}; VESC frames recovered "
+        f"{res.vesc_frames}; escaped {len(res.escaped)}"
+    )
+    for tb in res.escaped[:5]:
+        print(tb)
+    return 1 if res.escaped else 0
+
+
 def run(args: argparse.Namespace) -> int:
     """Run every benchmark, print the table, write the JSON; exit 0 (1 if a part failed)."""
+    if args.fuzz is not None:
+        if args.fuzz < 1:
+            print("racecar bench: --fuzz needs a positive number of cases", file=sys.stderr)
+            return 2
+        return run_fuzz_command(args.fuzz)
     import structlog
 
     from firmware_host.bench import decode, latency, process, report, vesc

@@ -14,38 +14,24 @@ import numpy as np
 from drivers.velodyne.assembly import RotationAssembler
 from drivers.velodyne.codec import VelodyneDecodeError, decode_packet, decode_packets
 from drivers.velodyne.position import decode_position_packet, encode_position_packet
+from firmware_host.bench import fuzz as bench_fuzz
 from tests.unit.velodyne.synth import stream
 
 N_CASES = 3000
 
 
 def fuzz_cases(n: int, seed: int = 0) -> Iterator[bytes]:
-    """Random payloads: noise of any size, truncated/extended and byte-flipped packets."""
-    rng = np.random.default_rng(seed)
+    """The tooling's fuzz cases, mutating this module's synthetic packets."""
     good, _t = stream(8, model="VLP-16")
     hdl, _t = stream(4, model="HDL-32E", return_mode="dual")
-    bases = good + hdl
-    for i in range(n):
-        kind = i % 5
-        base = bytearray(bases[int(rng.integers(len(bases)))])
-        if kind == 0:
-            size = int(
-                rng.choice([0, 1, 511, 512, 1205, 1206, 1207, 2412, int(rng.integers(3000))])
-            )
-            yield rng.bytes(size)
-        elif kind == 1:
-            yield bytes(base[: int(rng.integers(0, 1206))])
-        elif kind == 2:  # flip a few random bytes (flags, azimuths, mode, product...)
-            for _ in range(int(rng.integers(1, 8))):
-                base[int(rng.integers(1206))] = int(rng.integers(256))
-            yield bytes(base)
-        elif kind == 3:  # valid framing, random content (azimuths, bytes 1204/1205)
-            noise = bytearray(rng.bytes(1206))
-            for b in range(12):
-                noise[b * 100 : b * 100 + 2] = b"\xff\xee"
-            yield bytes(noise)
-        else:
-            yield bytes(base) + rng.bytes(int(rng.integers(1, 10)))
+    return bench_fuzz.fuzz_cases(n, seed, bases=good + hdl)
+
+
+def test_the_tooling_fuzz_run_lets_nothing_escape() -> None:
+    res = bench_fuzz.run_fuzz(500, seed=5)
+    assert res.cases == 500 and res.escaped == []
+    assert res.decoded > 0 and res.rejected > 0
+    assert res.vesc_frames >= 500  # the valid frame buried in each case was found
 
 
 def test_decode_packet_raises_only_decode_error() -> None:
