@@ -475,6 +475,27 @@ class RayCaster:
 
     # ------------------------------------------------------------------ obstacles
 
+    def _circle_crossings(
+        self, ox: float, oy: float, ux: FloatArray, uy: FloatArray, t: float
+    ) -> tuple[FloatArray, FloatArray, FloatArray, npt.NDArray[np.bool_]]:
+        """Horizontal crossings of the rays (N) with the obstacles' circles (K) at time ``t``.
+
+        Returns the obstacles' heights (K,), the entry and exit distances (N, K) and
+        which rays cross a circle ahead from outside it (N, K).
+        """
+        centres, radii, heights = obstacle_arrays(self.world.obstacles, t)
+        qx = ox - centres[:, 0]
+        qy = oy - centres[:, 1]
+        cq = qx * qx + qy * qy - radii * radii  # > 0: the sensor is outside the obstacle
+        b = ux[:, None] * qx[None, :] + uy[:, None] * qy[None, :]
+        disc = b * b - cq[None, :]
+        with np.errstate(invalid="ignore"):
+            root = np.sqrt(np.maximum(disc, 0.0))
+        t_in = -b - root
+        t_out = -b + root
+        crosses = (disc >= 0.0) & (cq[None, :] > 0.0) & (t_out > 0.0)
+        return heights, t_in, t_out, crosses
+
     def _obstacle_hits(
         self,
         ox: float,
@@ -487,20 +508,11 @@ class RayCaster:
         t: float,
     ) -> FloatArray:
         """Nearest hit on the obstacles' sides or tops (exact), vectorised rays × obstacles."""
-        centres, radii, heights = obstacle_arrays(self.world.obstacles, t)
-        qx = ox - centres[:, 0]
-        qy = oy - centres[:, 1]
-        cq = qx * qx + qy * qy - radii * radii  # > 0: the sensor is outside the obstacle
-        b = ux[:, None] * qx[None, :] + uy[:, None] * qy[None, :]
-        disc = b * b - cq[None, :]
-        with np.errstate(invalid="ignore"):
-            root = np.sqrt(np.maximum(disc, 0.0))
-        t_in = -b - root
-        t_out = -b + root
+        heights, t_in, t_out, crosses = self._circle_crossings(ox, oy, ux, uy, t)
         lo, hi = ray_windows(oz, tan_phi[:, None], heights[None, :])
         hi = np.minimum(hi, t_max[:, None])
         cand = np.maximum(t_in, lo)
-        ok = (disc >= 0.0) & (cq[None, :] > 0.0) & (t_out > 0.0) & (cand <= np.minimum(t_out, hi))
+        ok = crosses & (cand <= np.minimum(t_out, hi))
         out: FloatArray = np.where(ok, cand, np.inf).min(axis=1)
         return out
 
@@ -516,16 +528,7 @@ class RayCaster:
         t: float,
     ) -> FloatArray:
         """:meth:`_obstacle_hits` for fans: (N, R), from (N, K) crossings and (R, K) windows."""
-        centres, radii, heights = obstacle_arrays(self.world.obstacles, t)
-        qx = ox - centres[:, 0]
-        qy = oy - centres[:, 1]
-        cq = qx * qx + qy * qy - radii * radii
-        b = ux[:, None] * qx[None, :] + uy[:, None] * qy[None, :]
-        disc = b * b - cq[None, :]
-        with np.errstate(invalid="ignore"):
-            root = np.sqrt(np.maximum(disc, 0.0))
-        t_in = -b - root
-        t_out = -b + root
+        heights, t_in, t_out, crosses = self._circle_crossings(ox, oy, ux, uy, t)
         lo, hi = ray_windows(oz, tan_phi[None, :], heights[:, None])  # (K, R)
         hi = np.minimum(hi, t_max[None, :])
         # (K, N, R), reduced over the leading axis: numpy's reductions over a short
@@ -533,7 +536,6 @@ class RayCaster:
         t_in_k = t_in.T[:, :, None]
         t_out_k = t_out.T[:, :, None]
         cand = np.maximum(t_in_k, lo[:, None, :])
-        crosses = ((disc >= 0.0) & (cq[None, :] > 0.0) & (t_out > 0.0)).T  # (K, N)
-        ok = crosses[:, :, None] & (cand <= np.minimum(t_out_k, hi[:, None, :]))
+        ok = crosses.T[:, :, None] & (cand <= np.minimum(t_out_k, hi[:, None, :]))
         out: FloatArray = np.where(ok, cand, np.inf).min(axis=0)
         return out

@@ -23,7 +23,7 @@ once per model here, so that decoding is only array arithmetic.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 
 import numpy as np
@@ -197,19 +197,7 @@ VLP_16 = ModelSpec(
 )
 
 # Puck LITE: the VLP-16's layout, angles and product byte (0x22), lighter housing.
-PUCK_LITE = ModelSpec(
-    name="Puck LITE",
-    product_id=0x22,
-    n_lasers=16,
-    distance_unit=0.002,
-    elevation_deg=VLP_16.elevation_deg,
-    azimuth_offset_deg=(0.0,) * 16,
-    laser_spacing_us=2.304,
-    lasers_per_firing=1,
-    sequence_us=55.296,
-    sequences_per_block=2,
-    aliases=("PUCKLITE", "VLP16LITE"),
-)
+PUCK_LITE = replace(VLP_16, name="Puck LITE", aliases=("PUCKLITE", "VLP16LITE"))
 
 # Puck Hi-Res: the VLP-16 layout with a +-10 deg field of view in 1.33 deg steps.
 PUCK_HI_RES = ModelSpec(

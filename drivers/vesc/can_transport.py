@@ -19,7 +19,6 @@ counted and summarised.
 from __future__ import annotations
 
 import contextlib
-import math
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -31,7 +30,7 @@ from drivers.vesc import can_codec
 from drivers.vesc.ackermann import VescCommand
 from drivers.vesc.can_codec import CanFrame, Status1, Status2, Status3, Status4, Status5
 from drivers.vesc.protocol import VescDecodeError
-from drivers.vesc.transport import Telemetry, VescTransport
+from drivers.vesc.transport import Telemetry, VescTransport, require_positive
 
 __all__ = ["VescCanTransport"]
 
@@ -83,13 +82,11 @@ class VescCanTransport(VescTransport):
         super().__init__()
         if not 0 <= controller_id <= 254:
             raise ValueError(f"controller_id must be 0..254, got {controller_id}")
-        for name, value in (
-            ("reconnect_max", reconnect_max),
-            ("reconnect_min", reconnect_min),
-            ("recv_poll_interval", recv_poll_interval),
-        ):
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a positive number, got {value!r}")
+        require_positive(
+            reconnect_max=reconnect_max,
+            reconnect_min=reconnect_min,
+            recv_poll_interval=recv_poll_interval,
+        )
         self.interface = interface
         self.channel = channel
         self.bitrate = bitrate

@@ -35,7 +35,7 @@ import structlog
 from drivers.vesc import protocol
 from drivers.vesc.ackermann import VescCommand
 from drivers.vesc.protocol import CommPacketId, FwVersion, Unframer, VescDecodeError
-from drivers.vesc.transport import Telemetry, VescTransport
+from drivers.vesc.transport import Telemetry, VescTransport, require_positive
 
 __all__ = ["SUPPORTED_MIN", "VescFirmwareError", "VescSerialTransport"]
 
@@ -91,16 +91,14 @@ class VescSerialTransport(VescTransport):
         stats_interval: float = 1.0,
     ) -> None:
         super().__init__()
-        for name, value in (
-            ("poll_hz", poll_hz),
-            ("reply_timeout", reply_timeout),
-            ("reconnect_max", reconnect_max),
-            ("reconnect_min", reconnect_min),
-            ("handshake_timeout", handshake_timeout),
-            ("write_timeout", write_timeout),
-        ):
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a positive number, got {value!r}")
+        require_positive(
+            poll_hz=poll_hz,
+            reply_timeout=reply_timeout,
+            reconnect_max=reconnect_max,
+            reconnect_min=reconnect_min,
+            handshake_timeout=handshake_timeout,
+            write_timeout=write_timeout,
+        )
         self.port = port
         self.baudrate = baudrate
         self.poll_hz = poll_hz

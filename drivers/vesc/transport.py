@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import math
 import types
 from dataclasses import dataclass
 from typing import TypeVar
@@ -30,6 +31,13 @@ from drivers.vesc.protocol import FwVersion, Values
 __all__ = ["Telemetry", "TransportCounters", "VescTransport"]
 
 _T = TypeVar("_T", bound="VescTransport")
+
+
+def require_positive(**values: float) -> None:
+    """Raise ValueError naming the first setting that is not a finite positive number."""
+    for name, value in values.items():
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be a positive number, got {value!r}")
 
 
 @dataclass(frozen=True)
