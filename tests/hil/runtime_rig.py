@@ -127,6 +127,19 @@ class Rig:
         """Commands the VESC applied at or after ``t``."""
         return [a for a in self.applied if a.t >= t]
 
+    async def settle(self, quiet: float = 0.1, limit: float = 1.0) -> None:
+        """Let the simulated VESC read what the runtime already wrote to the pty.
+
+        A runtime that exits right after its last write (the stop's zero) leaves those
+        bytes in the pty; tearing the device down at once would lose them on a busy
+        machine. Returns once no command arrived for ``quiet`` s (at most ``limit`` s).
+        """
+        with anyio.move_on_after(limit):
+            seen = -1
+            while len(self.applied) != seen:
+                seen = len(self.applied)
+                await anyio.sleep(quiet)
+
     # ------------------------------------------------------------------ the LIDAR
 
     def start_lidar(self) -> None:

@@ -63,6 +63,7 @@ async def started(rig: Rig, **kwargs: Any) -> AsyncIterator[Started]:
             if not s.done.is_set():
                 s.runtime.request_stop("test over")
                 await s.wait()
+            await rig.settle()  # the device reads the last frames before it goes away
 
 
 @pytest.fixture
