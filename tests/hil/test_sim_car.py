@@ -143,7 +143,12 @@ async def test_lb_teleop_overrides_navigation(tmp_path: Path) -> None:
     assert want_speed == pytest.approx(expect_speed, abs=1e-3)
     assert want_steer == pytest.approx(expect_steer, abs=1e-3)
     # The follower is still live and asking for its own speed: teleop overrides it.
-    assert all(s.nav_speed == pytest.approx(run.cfg.follower.speed) for s in held)
+    # Teleop wins over a live navigation command that asks for the cruise speed. A single
+    # scan without a wall estimate lets navigation lapse for a moment (its 0.2 s timeout
+    # runs from the data's time), so it must be live in most samples, not in every one.
+    live = [s for s in held if s.nav_speed is not None]
+    assert all(s.nav_speed == pytest.approx(run.cfg.follower.speed) for s in live)
+    assert len(live) >= 0.9 * len(held), f"navigation live in {len(live)} of {len(held)}"
     settled = run.window(t_lb + 1.2, t_lb_off)
     speeds = np.array([s.speed for s in settled])
     steers = np.array([s.steering for s in settled])
