@@ -133,10 +133,17 @@ class ControlStack:
         return drive
 
     def commanded_speed(self, now: float) -> float:
-        """The speed safety must plan for: what navigation asks for, or what was last sent."""
+        """The speed safety must plan for: what navigation asks for, or what was last sent.
+
+        While autonomy is enabled that is at least the follower's cruise speed, even in
+        a moment when its command has lapsed (a scan with no wall estimate): otherwise
+        safety would judge the path at zero speed, release, and the follower's next
+        command could go out before the next cone scan judged it at speed.
+        """
         nav = self.arbiter.live_command(NAVIGATION, now)
         sent = self.arbiter.last_output.speed
-        return max(sent, nav.speed if nav is not None else 0.0)
+        cruise = self.follower.params.speed if self.arbiter.gate(NAVIGATION) else 0.0
+        return max(sent, nav.speed if nav is not None else 0.0, cruise)
 
     def on_cone_scan(
         self,

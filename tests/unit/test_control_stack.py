@@ -26,3 +26,14 @@ def test_safety_sector_covers_the_parallax_of_near_points() -> None:
             if cone_lo <= robot_angle <= cone_hi:
                 assert lo - 1e-9 <= psi <= hi + 1e-9, (r, math.degrees(psi))
     assert lo < cone_lo and hi > cone_hi
+
+
+def test_safety_plans_for_cruise_speed_while_autonomy_is_enabled() -> None:
+    from firmware_host.arbiter import NAVIGATION
+
+    cfg = default_sim_config()
+    stack = ControlStack(cfg)
+    assert stack.commanded_speed(0.0) == 0.0  # autonomy off, nothing sent
+    stack.arbiter.set_gate(NAVIGATION, True, 0.0, "RB")
+    # No live navigation command yet (it lapsed, or none came): still the cruise speed.
+    assert stack.commanded_speed(0.0) == cfg.follower.speed
