@@ -49,7 +49,8 @@ class LaserScan:
     - ``stamp``: the time of the newest point used;
     - ``oldest``: the time of the oldest point used (for data age);
     - ``received``: when the last UDP packet that completed it arrived (for
-      latency).
+      latency). ``stamp`` and ``oldest`` come from the sensor's clock, so data
+      that waited in the socket queue is as old as it is.
 
     ``complete`` is False for a scan closed by a timeout before its end arrived
     (the sensor stopped or packets were lost there): its missing bins read

@@ -30,12 +30,15 @@ sensor azimuth (parallax from the mount's x/y offset, about asin(offset / range)
 can be missed by a sector when it lies that close to the sector's edges, never by
 the full rotation.
 
-Times: a record's time is estimated as its packet's arrival time minus the firing
-time left in the packet after it. ``LaserScan.stamp``/``oldest`` are the newest and
-oldest record times in the scan's window (no-returns included, since they also tell
-that a bin was empty at that time); ``received`` is the arrival time of the packet
-that completed the scan (the first record past its end lies in it), or for a
-timed-out scan of the last packet used.
+Times: a record's time is estimated as its packet's time minus the firing time left
+in the packet after it, a packet's time being its sensor timestamp placed on the
+process clock (``sensor_clock.py``): its arrival time less the delay it had beyond
+the quickest packet, so a backlog read late is stamped as old as it is. Timeouts are
+judged on those times too while packets come (a backlog is not a silence).
+``LaserScan.stamp``/``oldest`` are the newest and oldest record times in the scan's
+window (no-returns included, since they also tell that a bin was empty at that time);
+``received`` is the arrival time of the packet that completed the scan (the first
+record past its end lies in it), or for a timed-out scan of the last packet used.
 
 Packet loss and reordering are counted from the per-packet sensor timestamps: a gap
 of k nominal packet periods is k-1 lost packets, a packet older than the newest one
@@ -80,6 +83,7 @@ from drivers.velodyne.models import (
     RECORDS_PER_BLOCK,
     ModelSpec,
 )
+from drivers.velodyne.sensor_clock import TIME_JUMP_US, SensorClock, timestamp_step_us
 
 __all__ = ["LaserScanProjector", "MountPose", "Rotation", "RotationAssembler", "ScanMode"]
 
@@ -93,8 +97,6 @@ ScanMode = Literal["ring", "band"]
 _A = TypeVar("_A", bound=npt.NDArray[Any])
 
 _TWO_PI = 2.0 * math.pi
-_HOUR_US = 3_600_000_000
-_TIME_JUMP_US = 1_000_000  # a timestamp step beyond 1 s is a resync, not loss
 _P = POINTS_PER_PACKET
 _DUAL = 0x39
 # rad: a point's bin angle vs its rotor azimuth, float32 rounding (a few 1e-7) with room
@@ -585,6 +587,7 @@ class _Ctx:
         frad: F32Array,
         dual: list[bool],
         arrival: list[float],
+        placed: list[float],
         idx: IntArray,
         bins: IntArray,
         rng: RangeArray,
@@ -599,7 +602,9 @@ class _Ctx:
         self.any_dual = any(dual)
         self.arrival = arrival
         ls, ld = timing.last_single, timing.last_dual
-        self.base = [a - (ld if d else ls) for a, d in zip(arrival, dual, strict=True)]
+        # Record times come from the packets' placed times (the sensor clock); the
+        # arrival times are when the process got them (``received``).
+        self.base = [a - (ld if d else ls) for a, d in zip(placed, dual, strict=True)]
         self.idx = idx
         self.n_bins = n_bins
         self.bins = bins  # may hold n_bins (= bin 0)
@@ -773,6 +778,7 @@ class RotationAssembler:
         self._windows: tuple[_Window, ...] = (self._rotation,)
         self._spec: ModelSpec | None = None
         self._last_ts: int | None = None
+        self._clock = SensorClock()
         self._done_rotations: list[Rotation] = []
         self._invalid_logged = False
         self._next_log: float | None = None
@@ -786,7 +792,7 @@ class RotationAssembler:
         self._per_record_windows = False
         # Packets held for the next batch (see _may_hold); tests can turn it off.
         self._defer = True
-        self._held: list[tuple[RawPackets, list[float]]] = []
+        self._held: list[tuple[RawPackets, list[float], list[float]]] = []
         self._held_n = 0
 
     # ------------------------------------------------------------------ public API
@@ -847,8 +853,6 @@ class RotationAssembler:
             return self.poll(float(np.max(np.asarray(now, dtype=np.float64))))
         decoded, arrival = got
         out: list[tuple[int, int, LaserScan]] = []
-        for scan in self._timeouts(arrival[0]):
-            out.append((-1, len(out), scan))
         self._process(decoded, arrival, out)
         if len(out) > 1:
             out.sort(key=lambda e: (e[0], e[1]))
@@ -963,19 +967,21 @@ class RotationAssembler:
 
     # ------------------------------------------------------------------ assembly
 
-    def _order(self, ts_all: list[int], dual: list[bool], tm: _Timing) -> list[bool]:
-        """Count loss and reordering from the sensor timestamps; which packets to use."""
+    def _order(
+        self, ts_all: list[int], dual: list[bool], tm: _Timing, arrival: list[float]
+    ) -> tuple[list[bool], list[float]]:
+        """Count loss and reordering from the sensor timestamps: which packets to use,
+        and the times of those (placed by the sensor clock, ``sensor_clock.py``)."""
         accept = [True] * len(ts_all)
+        times: list[float] = []
         last = self._last_ts
         us_single, us_dual = tm.period_single * 1e6, tm.period_dual * 1e6
+        clock = self._clock
         for i, ts in enumerate(ts_all):
+            step: int | None = None
             if last is not None:
-                dt = ts - last
-                if dt < -_HOUR_US // 2:
-                    dt += _HOUR_US
-                elif dt > _HOUR_US // 2:
-                    dt -= _HOUR_US
-                if -_TIME_JUMP_US < dt <= 0:
+                dt = timestamp_step_us(ts, last)
+                if -TIME_JUMP_US < dt <= 0:
                     # Late (or repeated): counted, left out. A late packet had been
                     # counted as lost when the gap it leaves was seen; take that back.
                     self.reordered_packets += 1
@@ -983,15 +989,17 @@ class RotationAssembler:
                         self.lost_packets -= 1
                     accept[i] = False
                     continue
-                if abs(dt) >= _TIME_JUMP_US:
+                if abs(dt) >= TIME_JUMP_US:
                     self.time_jumps += 1
                 else:
+                    step = dt
                     gap = round(dt / (us_dual if dual[i] else us_single)) - 1
                     if gap > 0:
                         self.lost_packets += gap
+            times.append(clock.place(step, arrival[i]))
             last = ts
         self._last_ts = last
-        return accept
+        return accept, times
 
     def _process(
         self,
@@ -1009,7 +1017,11 @@ class RotationAssembler:
             ts = batch.packet_timestamp_us.tolist()
             dual = (batch.packet_return_mode == _DUAL).tolist()
         tm = _timing(spec)
-        accept = self._order(ts, dual, tm)
+        accept, placed = self._order(ts, dual, tm, arrival)
+        # Timeouts are judged on the sensor's timeline: a backlog read late is data
+        # that came, not a silence (after a real gap the first packet is placed late).
+        for scan in self._timeouts(placed[0] if placed else arrival[-1]):
+            out.append((-1, len(out), scan))
         if not all(accept):
             if not any(accept):
                 return
@@ -1023,20 +1035,21 @@ class RotationAssembler:
         self.packets += len(arrival)
         if raw is not None:
             if self._defer and self._may_hold(raw):
-                self._hold(raw, arrival)
+                self._hold(raw, arrival, placed)
                 return
             if self._held:
-                raw, arrival = self._take_held(raw, arrival)
+                raw, arrival, placed = self._take_held(raw, arrival, placed)
                 dual = raw.dual
         elif self._held:
             self._release(out)
-        self._project_and_run(raw, batch, arrival, dual, out)
+        self._project_and_run(raw, batch, arrival, placed, dual, out)
 
     def _project_and_run(
         self,
         raw: RawPackets | None,
         batch: PointBatch | None,
         arrival: list[float],
+        placed: list[float],
         dual: list[bool],
         out: list[tuple[int, int, LaserScan]],
     ) -> None:
@@ -1068,6 +1081,7 @@ class RotationAssembler:
                 frad,
                 dual,
                 arrival,
+                placed,
                 idx,
                 bins,
                 rng,
@@ -1081,7 +1095,16 @@ class RotationAssembler:
             tm = _timing(batch.spec)
             idx, bins, rng_any = proj._project(batch, wrap=False)
             ctx = _Ctx(
-                tm, batch.firing_azimuth, dual, arrival, idx, bins, rng_any, proj.n_bins, batch
+                tm,
+                batch.firing_azimuth,
+                dual,
+                arrival,
+                placed,
+                idx,
+                bins,
+                rng_any,
+                proj.n_bins,
+                batch,
             )
         self._run_windows(ctx, out)
         if ctx._scratch is not None:
@@ -1126,30 +1149,32 @@ class RotationAssembler:
             w.held_last = top  # an upper bound of its last phase, for the next check
         return True
 
-    def _hold(self, raw: RawPackets, arrival: list[float]) -> None:
+    def _hold(self, raw: RawPackets, arrival: list[float], placed: list[float]) -> None:
         if not isinstance(raw.buffer, bytes):  # the caller may reuse its buffer
             raw = raw.copy()
-        self._held.append((raw, arrival))
+        self._held.append((raw, arrival, placed))
         self._held_n += raw.n
 
     def _take_held(
-        self, raw: RawPackets | None, arrival: list[float]
-    ) -> tuple[RawPackets, list[float]]:
-        parts = [r for r, _a in self._held]
-        times = [t for _r, a in self._held for t in a]
+        self, raw: RawPackets | None, arrival: list[float], placed: list[float]
+    ) -> tuple[RawPackets, list[float], list[float]]:
+        parts = [r for r, _a, _p in self._held]
+        got = [t for _r, a, _p in self._held for t in a]
+        at = [t for _r, _a, p in self._held for t in p]
         if raw is not None:
             parts.append(raw)
-            times.extend(arrival)
+            got.extend(arrival)
+            at.extend(placed)
         self._held = []
         self._held_n = 0
-        return RawPackets.concat(parts), times
+        return RawPackets.concat(parts), got, at
 
     def _release(self, out: list[tuple[int, int, LaserScan]] | None = None) -> None:
         """Process the held packets now (they complete nothing by themselves)."""
         if self._held:
-            raw, arrival = self._take_held(None, [])
+            raw, arrival, placed = self._take_held(None, [], [])
             sink: list[tuple[int, int, LaserScan]] = [] if out is None else out
-            self._project_and_run(raw, None, arrival, raw.dual, sink)
+            self._project_and_run(raw, None, arrival, placed, raw.dual, sink)
 
     # The windows in two passes. Planning decides, per window and from the azimuths
     # alone, where it wraps and ends and which positions it takes (the window's flags

@@ -116,10 +116,13 @@ Mutator = Callable[[int, bytes], list[bytes]]
 class LidarPlayer:
     """Replays ``packets`` over UDP at ``rate`` times the sensor's packet rate.
 
-    The sensor clock in the packets advances with the packets sent (so a 10x flood is
-    a sensor whose data comes ten times too fast). ``mutate(index, payload)`` returns the
-    datagrams to send for one packet (the default sends it as is): tests insert garbage
-    there. ``pause()`` / ``resume()`` make the sensor silent and back.
+    The sensor clock in the packets advances with the packets due (so a 10x flood is
+    a sensor whose data comes ten times too fast), and keeps running as a real sensor's
+    does: a silence (``pause()`` / ``resume()``) skips the packets it covered, and after
+    a stall of the sending loop the packets due are sent at once (a backlog, as the
+    kernel would have queued them), the older ones past 0.5 s skipped as lost.
+    ``mutate(index, payload)`` returns the datagrams to send for one packet (the
+    default sends it as is): tests insert garbage there.
     """
 
     packets: tuple[bytes, ...]
@@ -142,9 +145,10 @@ class LidarPlayer:
         self.paused_at = anyio.current_time()
 
     def resume(self) -> None:
-        """Send again."""
+        """Send again; the sensor clock has run on through the silence."""
         self.paused = False
         self.resumed_at = anyio.current_time()
+        self._index += round((self.resumed_at - self.paused_at) * self.rate / PACKET_PERIOD)
 
     async def run(self) -> None:
         """Send until cancelled."""
@@ -159,8 +163,11 @@ class LidarPlayer:
                     nxt = now
                     await anyio.sleep(0.001)
                     continue
-                # Catch up after a stall by at most 50 ms of packets: no unbounded burst.
-                nxt = max(nxt, now - 0.05)
+                # After a stall, the backlog goes at once, but no more than 0.5 s of it.
+                skip = int((now - 0.5 - nxt) / period)
+                if skip > 0:
+                    self._index += skip
+                    nxt += skip * period
                 while nxt <= now and not self.paused:
                     self._send_one(sock)
                     nxt += period
@@ -211,6 +218,20 @@ class CommandLog:
     def first_zero_after(self, t: float) -> Command | None:
         """The first command at or after ``t`` with zero speed."""
         return next((c for c in self.since(t) if c.speed == 0.0), None)
+
+    def zero_from(self, t: float) -> Command | None:
+        """The first command, at or after ``t``, of the run of zeros that lasts to the newest.
+
+        The moment the car was commanded to stop for good: a zero that a lapse of one
+        input let out, followed by motion again, is not it. None while the newest
+        command moves (or none came at or after ``t``).
+        """
+        found = None
+        for c in reversed(self.commands):
+            if c.t < t or c.speed != 0.0:
+                break
+            found = c
+        return found
 
     def first_moving_after(self, t: float) -> Command | None:
         """The first command at or after ``t`` with a positive speed."""

@@ -19,7 +19,12 @@ pytestmark = pytest.mark.hil
 ZERO_BOUND = 0.1
 
 
-async def _replug_needs_fresh_press(r: Rig, t_zero: float) -> None:
+async def _replug_needs_fresh_press(r: Rig, t_fault: float) -> float:
+    """Replug with RB still held; returns when the commands became zero for good.
+
+    The bound is checked on that moment, taken once the replugged pad has been
+    watched for 0.5 s: the zero came within it and nothing moved after it.
+    """
     await r.pad.replug()  # RB is still held: the INIT burst reports it held
     js = r.runtime.joystick
     await wait_for(lambda: js.state.connected, 5.0)
@@ -27,12 +32,15 @@ async def _replug_needs_fresh_press(r: Rig, t_zero: float) -> None:
     # Held across the unplug is not a fresh press: autonomy stays off, nothing moves.
     assert js.state.button(r.cfg.joystick.autonomy_button)
     assert not r.runtime.stack.arbiter.gate("navigation")
-    assert all(c.speed == 0.0 for c in r.log.since(t_zero))
+    stopped = r.log.zero_from(t_fault)
+    assert stopped is not None, r.log.since(t_fault)[-5:]
+    assert stopped.t - t_fault <= ZERO_BOUND, (stopped.t - t_fault, r.log.since(t_fault)[:10])
     # A fresh press enables it again.
     pressed = anyio.current_time()
     await r.pad.release("RB")
     await r.pad.hold("RB")
     await wait_for(lambda: r.log.first_moving_after(pressed) is not None, 5.0)
+    return stopped.t
 
 
 async def test_joystick_unplugged_with_rb_held(tmp_path: Path) -> None:
@@ -41,13 +49,10 @@ async def test_joystick_unplugged_with_rb_held(tmp_path: Path) -> None:
             await r.driving()
             await r.pad.unplug()  # the reader sees EOF
             unplugged = anyio.current_time()
-            await wait_for(lambda: r.log.first_zero_after(unplugged) is not None, 5.0)
-            zero = r.log.first_zero_after(unplugged)
-            assert zero is not None
-            assert zero.t - unplugged <= ZERO_BOUND, zero.t - unplugged
-            record_figure("joystick-eof", "zero_after_unplug_s", zero.t - unplugged)
+            await wait_for(lambda: not r.runtime.stack.arbiter.gate("navigation"), 5.0)
             assert r.runtime.joystick.disconnects == 1
-            await _replug_needs_fresh_press(r, zero.t)
+            stopped = await _replug_needs_fresh_press(r, unplugged)
+            record_figure("joystick-eof", "zero_after_unplug_s", stopped - unplugged)
     gone = events(logs, "joystick.disconnected")
     assert len(gone) == 1 and gone[0]["reason"] == "end of file"
     assert events(logs, "teleop.autonomy_needs_fresh_press")
@@ -82,11 +87,8 @@ async def test_joystick_enodev_with_rb_held(tmp_path: Path) -> None:
             t_gone = anyio.current_time()
             await r.pad.set_axis("LX", 0.1)
             await wait_for(lambda: reader.raised == 1, 5.0)
-            await wait_for(lambda: r.log.first_zero_after(t_gone) is not None, 5.0)
-            zero = r.log.first_zero_after(t_gone)
-            assert zero is not None
-            assert zero.t - t_gone <= ZERO_BOUND, zero.t - t_gone
-            record_figure("joystick-enodev", "zero_after_enodev_s", zero.t - t_gone)
-            await _replug_needs_fresh_press(r, zero.t)
+            await wait_for(lambda: not r.runtime.stack.arbiter.gate("navigation"), 5.0)
+            stopped = await _replug_needs_fresh_press(r, t_gone)
+            record_figure("joystick-enodev", "zero_after_enodev_s", stopped - t_gone)
     gone = events(logs, "joystick.disconnected")
     assert len(gone) == 1 and "ENODEV" in gone[0]["reason"]

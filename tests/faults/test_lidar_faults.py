@@ -268,14 +268,16 @@ async def test_lidar_scan_all_inf_or_zero(tmp_path: Path) -> None:
             # No estimate: the follower submits nothing new (it holds), so the
             # navigation input expires and the output is zero.
             assert nav.submits <= submits + 2  # the scans in flight at the switch
-            await wait_for(lambda: r.log.first_zero_after(switched) is not None, 5.0)
             # It persists: safety's stale rule stops the car, and it stays stopped.
             await wait_for(lambda: r.runtime.stack.safety.status.reason.value == "stale_scan", 5.0)
+            t_stale = anyio.current_time()
             assert r.runtime.stack.safety.state.value == "stop"
-            zero = r.log.first_zero_after(switched)
-            assert zero is not None
             await anyio.sleep(0.5)
-            assert all(c.speed == 0.0 for c in r.log.since(zero.t))
+            # Zero for good from the stale STOP on at the latest (one output tick later).
+            # (Navigation may lapse to zero earlier and revive once with a scan in flight.)
+            stopped = r.log.zero_from(switched)
+            assert stopped is not None, r.log.since(switched)[-5:]
+            assert stopped.t <= t_stale + 1.5 / r.cfg.arbiter.rate_hz, (stopped.t, t_stale)
             assert r.runtime.summary(anyio.current_time())["no_estimate"] > before
     stale = [e for e in events(logs, "safety.state") if e.get("reason") == "stale_scan"]
     assert stale

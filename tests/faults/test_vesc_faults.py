@@ -191,7 +191,7 @@ async def test_vesc_silent(tmp_path: Path) -> None:
             await wait_for(lambda: len(seen) >= n + 5, 5.0)
             # Telemetry is stale (marked, counted, logged) and safety plans with the
             # commanded speed.
-            assert vesc.counters.reply_timeouts >= 5
+            await wait_for(lambda: vesc.counters.reply_timeouts >= 5, 5.0)
             recent = seen[n:]
             assert all(not fresh for fresh, _v, _c in recent)
             assert all(v == cmd for _f, v, cmd in recent)

@@ -359,6 +359,7 @@ async def test_taken_udp_port_fails_clearly_and_still_zeroes_the_vesc(
     try:
         async with rig.running():
             code = await Runtime(rig.cfg, startup_timeout=2.0).run()
+            await rig.settle()  # the device reads the zero before it goes away
     finally:
         squatter.close()
     assert code == 1

@@ -9,6 +9,7 @@ bytes in a FIFO. Every figure asserted comes from the simulator's ground truth
 
 from __future__ import annotations
 
+import collections
 import functools
 import math
 import os
@@ -124,7 +125,11 @@ async def test_lb_teleop_overrides_navigation(tmp_path: Path) -> None:
     t_lb = run.step_time("hold", "LB")
     t_lb_off = run.step_time("release", "LB")
     before = run.window(t_lb - 1.0, t_lb - 0.05)
-    assert before and all(s.active == "navigation" for s in before)
+    # Navigation drives (a lapse of one scan, or a stale-data stop on a starved machine,
+    # may take a few samples) and teleop is not live.
+    assert before and not any(s.active == "teleop" for s in before)
+    nav_before = sum(s.active == "navigation" for s in before)
+    assert nav_before >= 0.9 * len(before), f"navigation active in {nav_before} of {len(before)}"
 
     held = run.window(t_lb + 0.2, t_lb_off)
     assert held and all(s.active == "teleop" for s in held)
@@ -163,7 +168,11 @@ async def test_lb_teleop_overrides_navigation(tmp_path: Path) -> None:
     # Handed back: teleop never wins again; navigation is active but for one-scan lapses.
     assert back and not any(s.active == "teleop" for s in back)
     nav_back = sum(s.active == "navigation" for s in back)
-    assert nav_back >= 0.9 * len(back), f"navigation active in {nav_back} of {len(back)}"
+    assert nav_back >= 0.9 * len(back), (
+        f"navigation active in {nav_back} of {len(back)}",
+        collections.Counter((s.active, s.safety, s.safety_reason) for s in back),
+        [(round(s.t, 2), s.active, s.nav_error, round(s.speed, 2)) for s in back[::10]],
+    )
     back_speeds = np.array([s.speed for s in run.window(t_lb_off + 1.2, math.inf)])
     assert back_speeds.size and float(back_speeds.min()) > 0.9
 

@@ -79,6 +79,30 @@ def test_batching_does_not_change_the_scans() -> None:
         assert (x.stamp, x.oldest, x.received) == pytest.approx((y.stamp, y.oldest, y.received))
 
 
+def test_a_backlog_read_late_is_stamped_by_the_sensor_clock() -> None:
+    # The same stream, read on time, and with a stall: from packet 200 on the reader
+    # fell 80 ms behind and took every queued packet at once. The stamps are the
+    # sensor's (to within the offset's drift allowance), not the time of the read.
+    payloads, times = stream(600)
+    late = np.array(times, dtype=np.float64)
+    late[200:320] = times[320] + 0.08  # all read together, 80 ms after the last was sent
+    late[320:] += 0.08  # and the rest arrives 80 ms late too
+    on_time = feed_all(RotationAssembler(), payloads, times)
+    stalled = feed_all(RotationAssembler(), payloads, late, step=1)
+    a, b = full(on_time), full(stalled)
+    assert [s.seq for s in a] == [s.seq for s in b]
+    for x, y in zip(a, b, strict=True):
+        assert y.stamp == pytest.approx(x.stamp, abs=1e-3)
+        assert y.oldest == pytest.approx(x.oldest, abs=1e-3)
+    # A scan completed inside the backlog was received when it was read, and its data
+    # is older than that by the backlog.
+    in_backlog = [(i, s) for i, s in stalled if s.sector is None and 200 <= i < 320]
+    assert in_backlog
+    for i, scan in in_backlog:
+        assert scan.received == late[i]
+        assert scan.received - scan.stamp > 0.05
+
+
 def test_decoded_batches_can_be_fed() -> None:
     payloads, times = stream(200)
     asm = RotationAssembler()
