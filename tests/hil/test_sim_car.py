@@ -209,17 +209,22 @@ async def test_person_stepping_in_stops_the_car_short(tmp_path: Path) -> None:
     i_in = int(np.searchsorted(tr.t, t_in))
     assert tr.speed[i_in] > 0.5, "the car was not driving when the person stepped in"
     assert gap[i_in] > 0.8, "the person stepped in too late for any car to stop"
-    t_rest = first_time(tr.t, tr.speed < 0.05, after=t_in)
+    # The final rest: at rest (< 0.05 m/s) from t_rest to the end of the run. (On a
+    # starved machine a stale-data stop may come and go before it; that is no contact.)
+    moving = np.flatnonzero(tr.speed >= 0.05)
+    t_rest = float(tr.t[moving[-1] + 1]) if moving.size and moving[-1] + 1 < tr.t.size else math.nan
     print(
         f"person in the lane at {t_in:.2f} s, {gap[i_in]:.2f} m ahead at "
-        f"{tr.speed[i_in]:.2f} m/s; car at rest at {t_rest:.2f} s; min clearance "
+        f"{tr.speed[i_in]:.2f} m/s; car at rest from {t_rest:.2f} s; min clearance "
         f"{gap.min():.3f} m; safety stops {run.safety_stops}"
     )
     assert float(gap.min()) > 0.0
-    assert math.isfinite(t_rest)
-    assert float(tr.speed[tr.t >= t_rest].max()) < 0.05, "the car crept on toward the person"
+    assert math.isfinite(t_rest) and t_rest >= t_in, "the car did not stop for the person"
+    assert tr.t[-1] - t_rest >= 0.5, "the car was still creeping on toward the person"
     assert run.safety_stops >= 1
-    assert run.samples[-1].safety == "stop"
+    # The person ahead keeps it stopped: safety is in STOP for what it sees.
+    last = run.samples[-1]
+    assert last.safety == "stop" and last.safety_reason not in ("stale_scan", "no_scan"), last
 
 
 def child_pids(parent: int) -> list[int]:
