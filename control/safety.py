@@ -49,9 +49,14 @@ Per scan (``SafetyController.update``):
    instantaneous time to collision ``r_b / max(v * cos(theta), 0)`` is below
    ``ttc_threshold`` (F1TENTH AEB; ``-r_dot = v * cos(theta)`` per beam, ``r_b`` the range
    minus the beam's distance from the LIDAR to the footprint's edge).
-6. **Hysteresis.** STOP -> DRIVE only once every scan for ``hold_time`` (scan stamps)
+6. **Hysteresis.** STOP -> DRIVE only once every scan for the hold time (scan stamps)
    has been clear; any obstacle or stale scan restarts the wait. DRIVE -> STOP at once.
-   The controller starts in STOP (no scan yet).
+   The controller starts in STOP (no scan yet). The hold time is ``hold_time``, doubled
+   (up to ``hold_max``) each time an obstacle stops the car again within
+   ``restop_window`` of a release: something that keeps moving in and out of the path
+   (a person dancing beside it, a door swinging) would otherwise release the car into
+   it again and again. Driving clear for ``restop_window`` brings it back to
+   ``hold_time``.
 
 Speed: ``v`` is ``max(measured, commanded)`` when telemetry is fresh and ``commanded``
 when it is not (``speed_policy = "max"``, the default). The max is more conservative than
@@ -130,6 +135,8 @@ class SafetyParams:
     margin: float = 0.25
     ttc_threshold: float = 0.4
     hold_time: float = 0.5
+    hold_max: float = 4.0
+    restop_window: float = 2.0
     stale_age: float = 0.25
     outlier_k: float = 0.0
     wall_max_age: float = 0.3
@@ -224,6 +231,9 @@ class SafetyController:
         self._filter = FilterParams(outlier_k=p.outlier_k, min_points=0)
         self.state = SafetyState.STOP
         self._clear_since: float | None = None
+        self._hold = p.hold_time  # the hold time now (module doc, 6)
+        self._released_at: float | None = None  # stamp of the last release after an obstacle
+        self._obstacle_stop = False  # this STOP is (also) an obstacle's
         self._last_stamp: float | None = None
         self._blind = False
         self.status = SafetyStatus(SafetyState.STOP, SafetyReason.NO_SCAN, stamp=math.nan)
@@ -349,6 +359,8 @@ class SafetyController:
         elif np.any(too_soon):
             reason = SafetyReason.TTC
         if reason is not None:
+            if not self._obstacle_stop:
+                self._back_off(stamp)
             hit = too_close | too_soon
             sensor_range = np.hypot(kx[hit] - p.lidar_x, ky[hit] - p.lidar_y)
             if float(sensor_range.min()) < float(scan.range_min) + p.blind_band:
@@ -363,6 +375,21 @@ class SafetyController:
         if self.state is SafetyState.STOP:
             if self._clear_since is None:
                 self._clear_since = stamp
-            if stamp - self._clear_since < p.hold_time:
+            if stamp - self._clear_since < self._hold:
                 return verdict(SafetyState.STOP, SafetyReason.HOLD)
+            if self._obstacle_stop:
+                self._released_at = stamp
+                self._obstacle_stop = False
         return verdict(SafetyState.DRIVE, SafetyReason.CLEAR)
+
+    @property
+    def hold(self) -> float:
+        """The hold time (s) a release waits for now: ``hold_time``, or more after re-stops."""
+        return self._hold
+
+    def _back_off(self, stamp: float) -> None:
+        # An obstacle stops the car: soon after a release, the next release waits longer.
+        self._obstacle_stop = True
+        p = self.params
+        again = self._released_at is not None and stamp - self._released_at < p.restop_window
+        self._hold = max(p.hold_time, min(2.0 * self._hold, p.hold_max)) if again else p.hold_time

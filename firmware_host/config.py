@@ -243,6 +243,12 @@ class SafetyConfig:
     hold_time: float = setting(
         0.5, "s the path must stay clear before STOP -> DRIVE", min=0.0, max=10.0
     )
+    hold_max: float = setting(
+        4.0, "s; the hold time doubles up to this on repeated stops", min=0.0, max=60.0
+    )
+    restop_window: float = setting(
+        2.0, "s; a stop this soon after a release doubles the hold time", min=0.0, max=60.0
+    )
     stale_age: float = setting(0.25, "s; an older scan means STOP", min=0.02, max=5.0)
 
 

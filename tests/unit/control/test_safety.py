@@ -252,6 +252,47 @@ def test_stays_stopped_while_an_object_flickers() -> None:
     assert s.state is SafetyState.DRIVE
 
 
+def _clear_until_drive(sc: SafetyController, t: float) -> tuple[float, float]:
+    """Clear scans until DRIVE; (the time it took, the time reached)."""
+    clear = make_scan([wall(3.0), wall(-3.0)])
+    start = t
+    while sc.update(_at(clear, t), None, t, 0.0, True, 1.0).state is not SafetyState.DRIVE:
+        t += DT
+        assert t < start + 30.0
+    return t - start, t + DT
+
+
+def test_the_hold_time_doubles_when_an_obstacle_stops_it_again_soon() -> None:
+    # Something keeps coming back into the path (a person dancing beside it): each
+    # release that is followed by another stop within restop_window waits twice as long.
+    p = SafetyParams(hold_time=0.5, hold_max=2.0, restop_window=2.0)
+    sc, t = _driving(p)
+    waits = []
+    for _ in range(4):
+        assert sc.update(_obstacle(0.6, t), None, t, 1.0, True, 1.0).is_stop
+        wait, t = _clear_until_drive(sc, t + DT)
+        waits.append(round(wait, 2))
+        assert sc.hold == pytest.approx(waits[-1], abs=1.5 * DT)
+    assert waits == pytest.approx([0.5, 1.0, 2.0, 2.0], abs=1.5 * DT)  # capped at hold_max
+    # Driving clear for restop_window: the next stop waits hold_time again.
+    clear = make_scan([wall(3.0), wall(-3.0)])
+    for _ in range(int(p.restop_window / DT) + 1):
+        assert sc.update(_at(clear, t), None, t, 1.0, True, 1.0).state is SafetyState.DRIVE
+        t += DT
+    assert sc.update(_obstacle(0.6, t), None, t, 1.0, True, 1.0).is_stop
+    wait, t = _clear_until_drive(sc, t + DT)
+    assert wait == pytest.approx(0.5, abs=1.5 * DT)
+
+
+def test_a_stale_data_stop_does_not_lengthen_the_hold() -> None:
+    sc, t = _driving()
+    for _ in range(3):
+        assert sc.check_stale(t + 1.0).reason is SafetyReason.STALE_SCAN
+        t += 1.0
+        wait, t = _clear_until_drive(sc, t)
+        assert wait == pytest.approx(P.hold_time, abs=1.5 * DT)
+
+
 def test_speed_decides_whether_a_point_is_too_close() -> None:
     # Clearance 0.75 m: fine at 0.5 m/s (0.33 m), a stop at 2 m/s (0.95 m).
     for v, expect in ((0.5, SafetyState.DRIVE), (2.0, SafetyState.STOP)):
