@@ -380,6 +380,8 @@ class SafetyController:
             if self._obstacle_stop:
                 self._released_at = stamp
                 self._obstacle_stop = False
+        elif self._released_at is not None and stamp - self._released_at >= p.restop_window:
+            self._hold = p.hold_time  # driven clear long enough: back to the base hold
         return verdict(SafetyState.DRIVE, SafetyReason.CLEAR)
 
     @property

@@ -279,6 +279,7 @@ def test_the_hold_time_doubles_when_an_obstacle_stops_it_again_soon() -> None:
     for _ in range(int(p.restop_window / DT) + 1):
         assert sc.update(_at(clear, t), None, t, 1.0, True, 1.0).state is SafetyState.DRIVE
         t += DT
+    assert sc.hold == p.hold_time
     assert sc.update(_obstacle(0.6, t), None, t, 1.0, True, 1.0).is_stop
     wait, t = _clear_until_drive(sc, t + DT)
     assert wait == pytest.approx(0.5, abs=1.5 * DT)
