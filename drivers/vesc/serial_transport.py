@@ -37,7 +37,7 @@ from drivers.vesc.ackermann import VescCommand
 from drivers.vesc.protocol import CommPacketId, FwVersion, Unframer, VescDecodeError
 from drivers.vesc.transport import Telemetry, VescTransport, require_positive
 
-__all__ = ["SUPPORTED_MIN", "VescFirmwareError", "VescSerialTransport"]
+__all__ = ["SUPPORTED_MIN", "VescFirmwareError", "VescSerialTransport", "encode_command"]
 
 log = structlog.get_logger(__name__)
 
@@ -48,6 +48,16 @@ VERIFIED_MAX_MAJOR = 7
 
 _FW_VERSION_FRAME = protocol.frame(protocol.encode_fw_version())
 _GET_VALUES_FRAME = protocol.frame(protocol.encode_get_values())
+
+
+def encode_command(command: VescCommand) -> bytes:
+    """The bytes written for one command: the motor frame (SET_RPM, or SET_CURRENT_BRAKE
+    when ``brake_current`` is set), then SET_SERVO_POS. ValueError if out of range."""
+    if command.brake_current is not None:
+        motor = protocol.encode_set_current_brake(command.brake_current)
+    else:
+        motor = protocol.encode_set_rpm(command.erpm)
+    return protocol.frame(motor) + protocol.frame(protocol.encode_set_servo_pos(command.servo))
 
 
 class VescFirmwareError(RuntimeError):
@@ -421,18 +431,11 @@ class VescSerialTransport(VescTransport):
                 else:
                     await anyio.wait_writable(fd)
 
-    def _encode(self, command: VescCommand) -> bytes:
-        if command.brake_current is not None:
-            motor = protocol.encode_set_current_brake(command.brake_current)
-        else:
-            motor = protocol.encode_set_rpm(command.erpm)
-        return protocol.frame(motor) + protocol.frame(protocol.encode_set_servo_pos(command.servo))
-
     def _validate(self, command: VescCommand) -> None:
-        self._encode(command)
+        encode_command(command)
 
     async def _write_command(self, command: VescCommand) -> bool:
-        data = self._encode(command)  # ValueError for a bad command, before any I/O
+        data = encode_command(command)  # ValueError for a bad command, before any I/O
         if self._lock is None:
             return False
         try:

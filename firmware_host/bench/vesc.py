@@ -6,6 +6,8 @@ import time
 from collections.abc import Callable
 
 from drivers.vesc import protocol
+from drivers.vesc.ackermann import VescCommand
+from drivers.vesc.serial_transport import encode_command
 
 
 def per_op_us(op: Callable[[], object], seconds: float, repeats: int = 5) -> float:
@@ -34,13 +36,6 @@ def per_op_us(op: Callable[[], object], seconds: float, repeats: int = 5) -> flo
     return best * 1e6
 
 
-def encode_command(erpm: float, servo: float) -> bytes:
-    """One drive command as the serial transport writes it: SET_RPM + SET_SERVO_POS frames."""
-    return protocol.frame(protocol.encode_set_rpm(erpm)) + protocol.frame(
-        protocol.encode_set_servo_pos(servo)
-    )
-
-
 def telemetry_frame() -> bytes:
     """A framed GET_VALUES reply (what the transport unframes 50 times a second)."""
     from drivers.sim.vesc import SimVesc
@@ -56,7 +51,7 @@ def bench_vesc(seconds: float) -> dict[str, float]:
 
     def encode() -> None:
         state[0] = (state[0] + 1) % 1000
-        encode_command(1000.0 + state[0], 0.5)
+        encode_command(VescCommand(erpm=1000.0 + state[0], servo=0.5))
 
     reply = telemetry_frame()
     unframer = protocol.Unframer()

@@ -69,8 +69,8 @@ from drivers.sim.vehicle import Vehicle, command_from_vesc
 from drivers.sim.vesc import SimVesc
 from drivers.velodyne.codec import encode_packets
 from drivers.vesc import protocol
-from drivers.vesc.ackermann import VescCommand
 from drivers.vesc.protocol import CommPacketId, Unframer
+from drivers.vesc.serial_transport import encode_command
 from drivers.vesc.transport import Telemetry
 from firmware_host.arbiter import NAVIGATION
 from firmware_host.config import Config
@@ -95,15 +95,6 @@ PACKETS_PER_STEP = 32  # packets fed to the assembler per step (42.5 ms)
 PACKETS_PER_CAST = 16  # packets per ray-cast call (21.2 ms), at one predicted pose
 VEHICLE_DT = 0.01
 _GET_VALUES_FRAME = protocol.frame(protocol.encode_get_values())
-
-
-def encode_command(command: VescCommand) -> bytes:
-    """The frames ``VescSerialTransport`` writes for one command (motor, then servo)."""
-    if command.brake_current is not None:
-        motor = protocol.encode_set_current_brake(command.brake_current)
-    else:
-        motor = protocol.encode_set_rpm(command.erpm)
-    return protocol.frame(motor) + protocol.frame(protocol.encode_set_servo_pos(command.servo))
 
 
 class LockstepSim:
