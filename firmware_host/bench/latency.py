@@ -25,8 +25,6 @@ until ``min_scans`` scan-caused frames (and at least ``min_duration`` s), or
 from __future__ import annotations
 
 import math
-import os
-import signal
 import subprocess
 import sys
 from collections.abc import Callable
@@ -38,6 +36,7 @@ import anyio
 import numpy as np
 
 from drivers.velodyne.udp import VelodyneReceiver
+from firmware_host.child_process import stop_process
 from firmware_host.config import Config, default_sim_config, replace, to_toml
 from firmware_host.stats import Histogram
 
@@ -166,17 +165,6 @@ def simside_command(
     if timing is not None:
         cmd += ["--timing", str(timing)]
     return cmd
-
-
-def stop_process(proc: subprocess.Popen[bytes], timeout: float = 15.0) -> None:
-    """SIGTERM, wait, then SIGKILL the process group if it does not exit."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-    try:
-        proc.wait(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
 
 
 @dataclass

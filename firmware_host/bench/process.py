@@ -22,7 +22,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from firmware_host.bench.latency import LatencySpec, bench_config, simside_command, stop_process
+from firmware_host.bench.latency import LatencySpec, bench_config, simside_command
+from firmware_host.child_process import stop_process
 from firmware_host.config import to_toml
 
 

@@ -18,14 +18,13 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import math
-import os
-import signal
 import socket
 import subprocess
 import sys
 from pathlib import Path
 from typing import Any, TextIO
 
+from firmware_host.child_process import stop_process
 from firmware_host.commands.run import OutputError, RunOutputs, add_output_arguments, open_outputs
 from firmware_host.config import Config, default_sim_config, load_config, replace
 
@@ -209,13 +208,7 @@ def run(args: argparse.Namespace) -> int:
             code, runtime = anyio.run(_run_sim, args, outputs.cfg, car, outputs)
         finally:
             outputs.close()
-            if car.poll() is None:
-                car.send_signal(signal.SIGTERM)
-            try:
-                car.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                os.killpg(car.pid, signal.SIGKILL)
-                car.wait()
+            stop_process(car, timeout=10.0)
     if runtime is not None:
         print_summary(args, cfg, out, runtime)
     if outputs.recorder is not None:

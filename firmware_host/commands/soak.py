@@ -22,14 +22,13 @@ import argparse
 import datetime as dt
 import json
 import math
-import os
-import signal
 import subprocess
 import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from firmware_host.child_process import stop_process
 from firmware_host.config import ConfigError, default_sim_config, load_config, to_toml
 
 #: The RSS growth goal of the issue, after warm-up.
@@ -174,13 +173,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             result = anyio.run(_soak, cfg, car, duration, warmup, interval)
         finally:
-            if car.poll() is None:
-                car.send_signal(signal.SIGTERM)
-            try:
-                car.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                os.killpg(car.pid, signal.SIGKILL)
-                car.wait()
+            stop_process(car, timeout=10.0)
     result.collisions, result.distance_m = _truth_figures(out)
     (out / "soak.json").write_text(json.dumps(_jsonable(asdict(result)), indent=2))
     _print_summary(result, out)

@@ -22,7 +22,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -32,6 +31,7 @@ from pathlib import Path
 import anyio
 
 from firmware_host.arbiter import NAVIGATION
+from firmware_host.child_process import stop_process
 from firmware_host.commands.sim import free_udp_port
 from firmware_host.config import Config, replace, to_toml
 from firmware_host.metrics import read_truth
@@ -173,13 +173,7 @@ async def run_hil(
                     await stopped.wait()
                 tg.cancel_scope.cancel()
         finally:
-            if car.poll() is None:
-                car.send_signal(signal.SIGTERM)
-            try:
-                car.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                os.killpg(car.pid, signal.SIGKILL)
-                car.wait()
+            stop_process(car, timeout=10.0)
     wall = time.perf_counter() - wall0
     try:
         info = json.loads((out_dir / "car.json").read_text())
