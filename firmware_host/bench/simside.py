@@ -15,7 +15,6 @@ runtime's ``anyio.current_time()`` also reads (CLOCK_MONOTONIC):
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 from pathlib import Path
 
@@ -62,17 +61,7 @@ def main(argv: list[str] | None = None) -> int:
         car = SimCar(opts)
         car.sender.on_send = on_send
         car.vesc.on_command = on_command
-        async with anyio.create_task_group() as tg:
-
-            async def on_signal() -> None:
-                with anyio.open_signal_receiver(signal.SIGTERM, signal.SIGINT) as sigs:
-                    async for _ in sigs:
-                        tg.cancel_scope.cancel()
-                        return
-
-            tg.start_soon(on_signal)
-            await car.run()
-            tg.cancel_scope.cancel()
+        await simcar_command.run_until_signal(car.run)
 
     try:
         anyio.run(run)

@@ -14,7 +14,9 @@ so the simulated car matches the one the runtime thinks it drives.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+from collections.abc import Awaitable, Callable
 from typing import Any
 
 from firmware_host.config import Config, ConfigError, default_sim_config, load_config
@@ -35,6 +37,23 @@ def parse_pose(text: str) -> tuple[float, float, float]:
     except ValueError as exc:
         raise argparse.ArgumentTypeError(f"expected X,Y,YAW, got {text!r}") from exc
     return (x, y, yaw)
+
+
+async def run_until_signal(run: Callable[[], Awaitable[object]]) -> None:
+    """Await ``run()`` (a car's ``run``) until it ends or SIGTERM / SIGINT arrives."""
+    import anyio
+
+    async with anyio.create_task_group() as tg:
+
+        async def on_signal() -> None:
+            with anyio.open_signal_receiver(signal.SIGTERM, signal.SIGINT) as sigs:
+                async for _ in sigs:
+                    tg.cancel_scope.cancel()
+                    return
+
+        tg.start_soon(on_signal)
+        await run()
+        tg.cancel_scope.cancel()
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -148,7 +167,6 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"racecar simcar: {exc}", file=sys.stderr)
         return 2
-    import signal
 
     import anyio
 
@@ -164,18 +182,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
 
     async def main() -> None:
-        car = SimCar(opts)
-        async with anyio.create_task_group() as tg:
-
-            async def on_signal() -> None:
-                with anyio.open_signal_receiver(signal.SIGTERM, signal.SIGINT) as sigs:
-                    async for _ in sigs:
-                        tg.cancel_scope.cancel()
-                        return
-
-            tg.start_soon(on_signal)
-            await car.run()
-            tg.cancel_scope.cancel()
+        await run_until_signal(SimCar(opts).run)
 
     anyio.run(main)
     return 0
