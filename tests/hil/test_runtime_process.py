@@ -27,6 +27,17 @@ def racecar(*args: str) -> list[str]:
     return [sys.executable, "-m", "firmware_host", *args]
 
 
+def run_with_config(config: Path) -> subprocess.CompletedProcess[str]:
+    """``racecar run --config CONFIG`` to its end (at most 60 s), output captured."""
+    return subprocess.run(
+        racecar("run", "--config", str(config)),
+        env=child_env(),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+
+
 def child_env(**extra: str) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC")}
     env["PYTHONPATH"] = str(REPO)
@@ -88,13 +99,7 @@ async def test_sigterm_zeroes_the_motor_sends_stopping_and_exits_0_within_1_s(
 def test_bad_config_exits_2_naming_the_key(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text('[lidar]\nport = 70000\n[vesc]\nstop_mod = "rpm"\n')
-    res = subprocess.run(
-        racecar("run", "--config", str(bad)),
-        env=child_env(),
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    res = run_with_config(bad)
     assert res.returncode == 2
     assert "lidar.port" in res.stderr and "65535" in res.stderr
     assert "stop_mod" in res.stderr and "stop_mode" in res.stderr  # unknown key, allowed names
@@ -105,13 +110,7 @@ def test_missing_vesc_exits_1_naming_the_device(tmp_path: Path) -> None:
     missing = tmp_path / "no-vesc"
     config = tmp_path / "racecar.toml"
     config.write_text(to_toml(replace(rig.cfg, vesc={"port": str(missing)})))
-    res = subprocess.run(
-        racecar("run", "--config", str(config)),
-        env=child_env(),
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    res = run_with_config(config)
     assert res.returncode == 1
     assert "VESC" in res.stderr and str(missing) in res.stderr
     assert "USB cable" in res.stderr and "dialout" in res.stderr
@@ -123,13 +122,7 @@ def test_taken_lidar_port_exits_1_naming_the_port(tmp_path: Path) -> None:
     config.write_text(to_toml(rig.cfg))
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as squatter:
         squatter.bind(("127.0.0.1", rig.port))
-        res = subprocess.run(
-            racecar("run", "--config", str(config)),
-            env=child_env(),
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
+        res = run_with_config(config)
     assert res.returncode == 1
     assert f"LIDAR: cannot bind UDP 127.0.0.1:{rig.port}" in res.stderr
     assert "in use" in res.stderr.lower()
