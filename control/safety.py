@@ -253,6 +253,13 @@ def path_poses(
     return PathPoses(x, y, yaw, s)
 
 
+#: Poses tested together in :func:`first_contact`: a point is tested only against the
+#: blocks of poses whose bounding box (grown by the footprint's radius) holds it.
+_POSE_BLOCK = 16
+#: m added to that radius: the box test must never drop a point the exact test keeps.
+_BOX_SLACK = 1e-6
+
+
 def first_contact(
     px: FloatArray, py: FloatArray, path: PathPoses, p: SafetyParams, widen: float = 0.0
 ) -> FloatArray:
@@ -267,20 +274,39 @@ def first_contact(
         return out
     front, rear = bumper_x(p), -p.rear_offset
     w = p.half_width + p.corridor_margin + widen
-    reach = path.s[-1] + math.hypot(max(front, -rear), w)
-    near = np.hypot(px, py) <= reach
-    if not np.any(near):
+    radius = math.hypot(max(abs(front), abs(rear)), w)
+    reach = path.s[-1] + radius
+    near = np.flatnonzero(np.hypot(px, py) <= reach)
+    if near.size == 0:
         return out
     qx, qy = px[near], py[near]
-    c, s = np.cos(path.yaw)[:, None], np.sin(path.yaw)[:, None]
-    dx, dy = qx[None, :] - path.x[:, None], qy[None, :] - path.y[:, None]
-    lx = c * dx + s * dy
-    ly = -s * dx + c * dy
-    inside = (lx >= rear) & (lx <= front) & (np.abs(ly) <= w)
-    hit = inside.any(axis=0)
-    k = np.argmax(inside, axis=0)
-    travel = np.where(hit, path.s[np.maximum(k - 1, 0)], np.inf)
-    travel[hit & (k == 0)] = 0.0
+    cos, sin = np.cos(path.yaw), np.sin(path.yaw)
+    first = np.full(near.size, -1, dtype=np.intp)  # the first pose whose footprint holds it
+    box = radius + _BOX_SLACK
+    # Poses in order, a block at a time: a point inside a pose's footprint lies within
+    # ``radius`` of that pose, so only the points in a block's grown bounding box are
+    # tested against it, and a point found is not tested again (its first pose is known).
+    for a in range(0, path.x.size, _POSE_BLOCK):
+        bx, by = path.x[a : a + _POSE_BLOCK], path.y[a : a + _POSE_BLOCK]
+        cand = np.flatnonzero(
+            (first < 0)
+            & (qx >= bx.min() - box)
+            & (qx <= bx.max() + box)
+            & (qy >= by.min() - box)
+            & (qy <= by.max() + box)
+        )
+        if cand.size == 0:
+            continue
+        c, s = cos[a : a + _POSE_BLOCK, None], sin[a : a + _POSE_BLOCK, None]
+        dx, dy = qx[cand][None, :] - bx[:, None], qy[cand][None, :] - by[:, None]
+        lx = c * dx + s * dy
+        ly = -s * dx + c * dy
+        inside = (lx >= rear) & (lx <= front) & (np.abs(ly) <= w)
+        hit = inside.any(axis=0)
+        first[cand[hit]] = a + np.argmax(inside[:, hit], axis=0)
+    hit = first >= 0
+    travel = np.where(hit, path.s[np.maximum(first - 1, 0)], np.inf)
+    travel[hit & (first == 0)] = 0.0
     out[near] = travel
     return out
 
