@@ -446,8 +446,8 @@ def compact_objects(x: FloatArray, y: FloatArray) -> BoolArray:
     before = np.where(first > 0, r[np.maximum(first - 1, 0)], np.inf)
     after = np.where(last < n - 1, r[np.minimum(last + 1, n - 1)], np.inf)
     free = (before > r[first] + OBJECT_GAP) & (after > r[last] + OBJECT_GAP)
-    out = (small & free)[label]
-    return out
+    keep: BoolArray = small & free
+    return keep[label]
 
 
 def ego_motion(

@@ -203,6 +203,17 @@ def clearance_around(
     return float(np.min(r - edge))
 
 
+def turn_around_length(wheelbase: float, max_steering: float) -> float:
+    """The path length (m) of the car's tightest U-turn: half a circle at full lock,
+    ``pi * wheelbase / tan(max_steering)``.
+
+    A car that cannot reverse is boxed in when no steering keeps it free for this long:
+    whatever room it has left ends before it could even turn round (a dead end). A path
+    free for a U-turn's length lets it turn away, or drive on.
+    """
+    return math.pi * wheelbase / math.tan(max_steering)
+
+
 def free_arc(
     caster: RayCaster,
     pose: tuple[float, float, float],
@@ -220,7 +231,8 @@ def free_arc(
 
     For each of ``steerings`` angles, the footprint ``box`` (robot frame) is placed every
     ``step`` m along the arc (curvature ``tan(delta) / wheelbase``) over ``length`` m; the
-    path is free when every placement keeps ``gap`` from every wall and obstacle.
+    path is free when every placement keeps ``gap`` from every wall and obstacle. Only
+    constant-steering arcs: a way out that needs an S-bend is not found (a lower bound).
     """
     x0, y0, yaw0 = pose
     for delta in np.linspace(-max_steering, max_steering, steerings):

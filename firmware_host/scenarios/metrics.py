@@ -15,20 +15,25 @@ Names (exactly these keys in ``summary.json``; see ``docs/scenarios.md``):
 - ``stops``: how many times the car came to rest (speed < 0.02 m/s after > 0.2 m/s, not
   in a collision); ``stop_events`` lists each with its time, the zero command's time and
   ``clearance_m``, the free distance ahead of the car's front within its corridor then.
-- ``false_stops``: stops whose clearance ahead, at the zero command, exceeded the safety
-  controller's stop distance at the speed then plus :data:`FALSE_STOP_SLACK` (nothing
-  was in the path within the stop distance), with no ``[[obstacles]]`` entry that near
-  ahead within the corridor widened by ``safety.moving_margin`` (safety widens the path
-  that much for what may move).
+- ``false_stops``: stops after which the car could have driven on: at rest, some steering
+  within its lock gives a free path (truth: ``firmware_host.metrics.free_arc`` over the
+  car's U-turn length, ``turn_around_length``), and at the zero command the clearance
+  ahead exceeded the safety controller's stop distance at the speed then plus
+  :data:`FALSE_STOP_SLACK` (nothing was in the path within the stop distance), with no
+  ``[[obstacles]]`` entry that near ahead within the corridor widened by
+  ``safety.moving_margin`` (safety widens the path that much for what may move). A stop
+  in front of a dead end (no steering frees a U-turn's length) is not false, however
+  early it came: the car, which never reverses, had nowhere to go.
 - ``min_clearance_m``: the smallest gap between the car's footprint and any wall or
   obstacle over the run (sampled at 10 Hz).
 - ``reaction_time_s``: from an ``[[obstacles]]`` entry first being in the car's corridor
   within the stop distance (truth) to the zero command that stopped the car (negative
   when it stopped earlier); None when no obstacle ever entered the path.
 - ``stuck_s``: time after autonomy starts that the car stands, commanded to (zero
-  speed; not in a collision), although some steering within its lock gives a free path ahead (truth:
-  ``firmware_host.metrics.free_arc``, the footprint swept over :data:`STUCK_PATH` m).
-  A run that never leaves the start counts here, not as a run with no false stops.
+  speed; not in a collision), although some steering within its lock gives a free path
+  ahead: the same test as a false stop's (the footprint swept over the car's U-turn
+  length). A run that never leaves the start counts here, not as a run with no false
+  stops; a car boxed in (a dead end) does not.
 - ``time_capped_s``: time safety spent capping navigation's speed (state ``capped``);
   None when the mode does not record safety's state (HIL).
 """
@@ -57,6 +62,7 @@ from firmware_host.metrics import (
     path_entry_time,
     read_truth,
     true_wall_distance,
+    turn_around_length,
 )
 from firmware_host.scenarios.record import RunRecord
 from firmware_host.scenarios.schema import Scenario
@@ -84,7 +90,6 @@ METRIC_NAMES: tuple[str, ...] = (
 FALSE_STOP_SLACK = 0.25  # m: geometry differences between the controller's corridor and truth
 MOVING_SPEED = 0.05  # m/s: error samples are taken while the car moves faster than this
 CLEARANCE_EVERY = 0.1  # s between min_clearance samples
-STUCK_PATH = 0.5  # m of free swept path that make a standing car stuck, not blocked
 
 
 def _num(v: float) -> float | None:
@@ -122,6 +127,12 @@ def run_metrics(scenario: Scenario, cfg: Config, world: World, record: RunRecord
     front = box[1]
     sp = safety_params(cfg)
     corridor = sp.half_width + sp.corridor_margin
+    way_out = turn_around_length(vp.wheelbase, vp.max_steering)
+
+    def can_go(pose: tuple[float, float, float], t: float) -> bool:
+        """Some steering frees a U-turn's length from ``pose``: the car is not boxed in."""
+        return free_arc(caster, pose, t, box, vp.wheelbase, vp.max_steering, way_out)
+
     side, desired = cfg.follower.side, cfg.follower.distance
     after = truth.t >= record.enable_time
     moving = after & (truth.speed > MOVING_SPEED) & ~truth.collided
@@ -152,7 +163,7 @@ def run_metrics(scenario: Scenario, cfg: Config, world: World, record: RunRecord
         # safety keeps moving_margin from things that may move, wherever the car heads.
         pose = (float(truth.x[j]), float(truth.y[j]), float(truth.yaw[j]))
         person = _person_ahead(world, pose, ev.t_command, front, limit, corridor + sp.moving_margin)
-        false = clear_cmd > limit and not person
+        false = clear_cmd > limit and not person and can_go((ev.x, ev.y, ev.yaw), ev.t)
         false_stops += int(false)
         events.append(
             {
@@ -202,7 +213,7 @@ def run_metrics(scenario: Scenario, cfg: Config, world: World, record: RunRecord
         if j >= 0 and cmd_v[j] != 0.0:
             continue  # commanded to move, getting going: not held
         pose = (float(truth.x[i]), float(truth.y[i]), float(truth.yaw[i]))
-        if free_arc(caster, pose, t, box, vp.wheelbase, vp.max_steering, STUCK_PATH):
+        if can_go(pose, t):
             stuck += CLEARANCE_EVERY
     capped: float | None = None
     if record.safety_states:

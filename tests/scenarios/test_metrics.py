@@ -120,6 +120,39 @@ def test_stop_with_nothing_ahead_is_false(tmp_path: Path) -> None:
     assert m["stops"] == 1 and m["false_stops"] == 1
     assert m["stop_events"][0]["clearance_m"] is None  # nothing ahead in the corridor at all
     assert any("false_stops" in w for w in check_expect(sc, m))
+    # At rest from t = 4.25 to the end with a free road ahead, commanded to stand: stuck.
+    assert m["stuck_s"] == pytest.approx(8.0 - 4.25, abs=0.15)
+
+
+def test_stop_before_a_dead_end_is_not_false(tmp_path: Path) -> None:
+    # A 2.4 m corridor closed 0.85 m ahead of the stopped car's front. The clearance at the
+    # zero command (0.975 m) is more than the stop distance at 1 m/s plus the slack
+    # (0.725 m), and the tightest turn (0.72 m past the front) would miss the end wall, but
+    # no steering frees a U-turn's length (the car's needs 2.3 m of width): the car, which
+    # never reverses, had nowhere to go. Not a false stop, and not stuck.
+    x, cmd = braking_run(tmp_path)
+    end = float(x[-1]) + FRONT + 0.85
+    walls = [[-10.0, -1.2, end, -1.2], [-10.0, 1.2, end, 1.2], [end, -1.2, end, 1.2]]
+    sc = scenario(world={"walls": walls}, expect={"must_stop": True})
+    m = compute(sc, tmp_path, cmd)
+    assert m["stops"] == 1
+    ev = m["stop_events"][0]
+    assert ev["clearance_at_command_m"] == pytest.approx(0.975, abs=0.01)
+    assert m["false_stops"] == 0 and not ev["false"]
+    assert m["stuck_s"] == 0.0
+    assert check_expect(sc, m) == []
+
+
+def test_stop_before_a_wall_it_can_turn_away_from_is_false(tmp_path: Path) -> None:
+    # The same stop, but the end wall stands across an open room (walls 6 m to each side):
+    # the car could have turned away on a free arc, so stopping there hinders it.
+    x, cmd = braking_run(tmp_path)
+    end = float(x[-1]) + FRONT + 0.85
+    walls = [[-10.0, -6.0, end, -6.0], [-10.0, 6.0, end, 6.0], [end, -6.0, end, 6.0]]
+    sc = scenario(world={"walls": walls})
+    m = compute(sc, tmp_path, cmd)
+    assert m["stops"] == 1 and m["false_stops"] == 1
+    assert m["stuck_s"] == pytest.approx(8.0 - 4.25, abs=0.15)
 
 
 def test_goal_and_expectations(tmp_path: Path) -> None:
