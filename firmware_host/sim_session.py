@@ -189,27 +189,50 @@ class SimulatedCar(Protocol):
     def summary(self) -> CarSummary: ...
 
 
-#: The simulated car's scheduling priority (nice value), where the user may raise it.
-#: It stands for hardware, whose sensor keeps its rate however busy the car's computer
-#: is: on a loaded machine the car keeps real time and the runtime (at the user's own
-#: priority) is the one that competes for the CPU, which is what a HIL run judges.
+#: The simulated car's scheduling: the lowest real-time priority (``SCHED_RR`` 1), else
+#: a nice value of -10, whichever this user may set (both need root or CAP_SYS_NICE; the
+#: real-time one also RLIMIT_RTPRIO). The car stands for hardware, whose sensor keeps
+#: its rate however busy the car's computer is: the car keeps real time and the runtime
+#: (at the user's own priority) is the one that competes for the CPU, which is what a
+#: HIL run judges. A nice value is not enough on a machine that other real-time-ish work
+#: shares (other cars at -10): the car then falls seconds behind and the runtime
+#: (rightly) stops for its stale packets. The kernel's real-time throttling keeps a
+#: runaway car from taking a whole core.
+CAR_RT_PRIORITY = 1
 CAR_NICE = -10
+
+
+def raise_car_priority(pid: int) -> str:
+    """Give process ``pid`` (a simulated device) the car's priority; what it got.
+
+    ``"rr"`` (``SCHED_RR`` at ``CAR_RT_PRIORITY``), ``"nice"`` (``CAR_NICE``) or ``"none"``
+    (this user may raise neither). Call it before the process starts its threads: they
+    inherit it.
+    """
+    with contextlib.suppress(OSError, AttributeError):  # no permission; not on Linux
+        os.sched_setscheduler(pid, os.SCHED_RR, os.sched_param(CAR_RT_PRIORITY))
+        return "rr"
+    with contextlib.suppress(OSError):
+        os.setpriority(os.PRIO_PROCESS, pid, CAR_NICE)
+        return "nice"
+    return "none"
 
 
 class CarProcess:
     """The simulated car as a child process (``command``), its output in ``log``.
 
     It gets its own session, so a Ctrl-C to the terminal reaches the runtime only, and
-    the runtime's stop comes first; and a higher priority (``nice``, see ``CAR_NICE``)
-    where this user may give it one. ``t0`` and the summary come from the car's JSON log
+    the runtime's stop comes first; and a higher priority (:func:`raise_car_priority`)
+    where this user may give it one (``priority`` says which it got). ``t0`` and the summary come from the car's JSON log
     lines (``sim.car.ready``, ``sim.car.stopped``); a car program that logs neither
     (the HIL scenario's car writes ``car.json``) leaves them None.
     """
 
-    def __init__(self, command: Sequence[str], log: Path, *, nice: int = CAR_NICE) -> None:
+    def __init__(self, command: Sequence[str], log: Path) -> None:
         self.command = list(command)
         self.log = log
-        self.nice = nice
+        #: What :func:`raise_car_priority` got for it, once started.
+        self.priority = ""
         self.proc: subprocess.Popen[bytes] | None = None
         self._events: dict[str, dict[str, Any]] = {}
         self._read_to = 0
@@ -227,8 +250,7 @@ class CarProcess:
                 self.command, stdout=out, stderr=subprocess.STDOUT, start_new_session=True
             )
         # Before the car's first packet: its threads, started later, inherit it.
-        with contextlib.suppress(OSError):  # raising priority needs root (CAP_SYS_NICE)
-            os.setpriority(os.PRIO_PROCESS, self.proc.pid, self.nice)
+        self.priority = raise_car_priority(self.proc.pid)
 
     def running(self) -> bool:
         """The process has not exited."""

@@ -174,6 +174,7 @@ async def run_hil(
         wall_time=wall,
         goal_time=info.get("goal_time"),
         exit_code=code,
+        stale_stops=runtime.stats.lidar_stale,
     )
     if not math.isfinite(enable_mono):
         record.notes.append("the navigation gate never opened (did the runtime start?)")

@@ -56,6 +56,9 @@ class RunRecord:
     sim_time: float = 0.0
     wall_time: float = 0.0
     cpu_time: float | None = None  # this process's CPU seconds (lockstep only)
+    #: How often safety's watchdog stopped the car for stale data (HIL only: the real-time
+    #: runtime fell behind the sensor, which lockstep cannot do).
+    stale_stops: int | None = None
     goal_time: float | None = None
     #: Safety's state at each truth sample, ``(t, state)`` (lockstep only; empty otherwise).
     safety_states: list[tuple[float, str]] = field(default_factory=list)

@@ -167,6 +167,7 @@ def run_scenario(
                 "wall_time_s": round(rec.wall_time, 3),
                 "speedup": round(rec.speedup, 2) if math.isfinite(rec.speedup) else None,
                 "cpu_time_s": None if rec.cpu_time is None else round(rec.cpu_time, 3),
+                "stale_stops": rec.stale_stops,
                 "notes": rec.notes,
             }
         )

@@ -15,7 +15,6 @@ and leaving the vehicle out keeps the CPU free for the runtime under test.
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
 import socket
@@ -35,7 +34,7 @@ from drivers.sim.joystick import ScriptedJoystick
 from drivers.sim.vesc import SimVesc, SimVescPty
 from firmware_host.config import Config, default_sim_config, replace
 from firmware_host.control_stack import conversion
-from firmware_host.sim_session import CAR_NICE, free_udp_port, sim_config, wait_for
+from firmware_host.sim_session import free_udp_port, raise_car_priority, sim_config, wait_for
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -154,8 +153,7 @@ class Rig:
             start_new_session=True,
         )
         # It stands for hardware, which keeps its rate however busy the computer is.
-        with contextlib.suppress(OSError):
-            os.setpriority(os.PRIO_PROCESS, proc.pid, CAR_NICE)
+        raise_car_priority(proc.pid)
         assert proc.stdout is not None
         self._lidar, self._lidar_out = proc, BufferedByteReceiveStream(proc.stdout)
 

@@ -1,14 +1,17 @@
 """HIL mode (real runtime, simulated car, real transports, real time) and its agreement
 with lockstep on two short scenarios.
 
-Tolerances (stated): loss_m within 0.05 m; collisions equal; a car that reached the goal
-in one mode reached it in the other, with time_to_goal_s within 1.0 s (compared only when
-the HIL run had no stop: on a loaded machine the real-time runtime can miss a scan for
-stale_age and safety then stops it, correctly, for about a second); in the safety
-scenario both come to rest short of the person, the final clearance within 0.25 m.
-Lockstep and HIL differ by design in the sensor's random streams, in timing (the
-runtime's real scan-to-command latency, the machine's jitter) and in the documented
-lockstep shortcuts.
+Tolerances (stated): collisions equal; in the safety scenario both come to rest short of
+the person. When the HIL run kept up with the sensor (safety's watchdog never stopped it
+for stale data, ``stale_scan``): loss_m within 0.05 m; a car that reached the goal in one
+mode reached it in the other, with time_to_goal_s within 1.0 s (when it never stopped:
+a stop for a lost packet in the cone holds the car for a hold time); the final clearance to
+the person within 0.25 m. A stale-data stop is the right reaction of a real-time runtime
+that a loaded machine starves, and lockstep cannot make one: the car then stops and
+starts again, so its path, its speed at the person and its times are another run's, and
+only the safety outcomes compare. Lockstep and HIL differ by design in the sensor's
+random streams, in timing (the runtime's real scan-to-command latency, the machine's
+jitter) and in the documented lockstep shortcuts.
 """
 
 from __future__ import annotations
@@ -52,14 +55,21 @@ def test_lockstep_and_hil_agree(tmp_path: Path) -> None:
         lock = run_scenario(sc, mode="lockstep", out=tmp_path / "lock", trials=1)
         hil = run_scenario(sc, mode="hil", out=tmp_path / "hil", trials=1)
         a, b = lock.per_trial[0], hil.per_trial[0]
-        assert a["loss_m"] == pytest.approx(b["loss_m"], abs=0.05)
+        assert a["stale_stops"] is None and b["stale_stops"] is not None
+        # The safety outcomes, however loaded the machine.
         assert a["collisions"] == b["collisions"]
-        assert a["reached_goal"] == b["reached_goal"]
-        if a["reached_goal"] and b["stops"] == 0:
-            assert a["time_to_goal_s"] == pytest.approx(b["time_to_goal_s"], abs=1.0)
         if sc.expect.must_stop:
             assert a["stops"] >= 1 and b["stops"] >= 1
             assert a["collisions"] == b["collisions"] == 0
+        if b["stale_stops"]:
+            print(f"{sc.name}: HIL stopped {b['stale_stops']} times for stale data; paths differ")
+            continue
+        # The same run in both modes: the path, the goal and where the car stopped.
+        assert a["loss_m"] == pytest.approx(b["loss_m"], abs=0.05)
+        assert a["reached_goal"] == b["reached_goal"]
+        if a["reached_goal"] and b["stops"] == 0:  # (a stop for a lost packet holds it)
+            assert a["time_to_goal_s"] == pytest.approx(b["time_to_goal_s"], abs=1.0)
+        if sc.expect.must_stop:
             ca = a["stop_events"][-1]["clearance_m"]
             cb = b["stop_events"][-1]["clearance_m"]
             assert ca == pytest.approx(cb, abs=0.25)
