@@ -190,6 +190,13 @@ class VescConfig:
         min=0.0,
         max=10.0,
     )
+    resend_interval: float = setting(
+        0.1,
+        "s; a command equal to the last one written goes out again after this long (the "
+        "VESC's timeout stays fed); a changed command or a stop goes out at once, every time",
+        min=0.01,
+        max=1.0,
+    )
     stop_mode: str = setting(
         "rpm",
         "how a zero command stops the motor: SET_RPM 0 or a brake current",
@@ -563,6 +570,12 @@ def _cross_checks(cfg: Config) -> list[str]:
     if cfg.vesc.servo_min >= cfg.vesc.servo_max:
         errors.append(
             f"vesc.servo_min: must be below vesc.servo_max ({cfg.vesc.servo_min} >= {cfg.vesc.servo_max})"
+        )
+    timeout = cfg.vesc.firmware_timeout
+    if timeout > 0.0 and cfg.vesc.resend_interval > 0.5 * timeout:
+        errors.append(
+            f"vesc.resend_interval: must be at most half of vesc.firmware_timeout, so one lost "
+            f"frame does not let the VESC time out ({cfg.vesc.resend_interval} > {0.5 * timeout})"
         )
     if cfg.lidar.z_min >= cfg.lidar.z_max:
         errors.append(

@@ -367,10 +367,11 @@ class ControlCycle:
             n, now, out, command, cause, scan, scan.seq if scan is not None else seq
         )
 
-    def sent(self, pending: PendingOutput, written: float | None) -> None:
-        """``pending``'s frame was written at ``written`` (None: the transport dropped it).
+    def sent(self, pending: PendingOutput, written: float | None, *, held: bool = False) -> None:
+        """``pending``'s frame was written at ``written`` (None: the transport dropped it,
+        or, ``held``, it was not written because the VESC already had this command).
 
-        Also for a dropped frame: the arbiter's limits stage moved on anyway.
+        Also for a frame not written: the arbiter's limits stage moved on anyway.
         """
         drive = pending.output.drive
         step = OutputStep(
@@ -382,6 +383,7 @@ class ControlCycle:
             cause=pending.cause,
             seq=pending.seq,
             sent=written is not None,
+            held=held,
         )
         self.listeners.on_output(step, pending.scan, written)
 

@@ -137,6 +137,45 @@ class LatestSlot:
         self.published += 1
 
 
+class ResendPolicy:
+    """Which outputs go on the wire: fewer writes, the same commands on the VESC.
+
+    A command goes out when it differs from the last one written, when it is a stop
+    (every stop is written: a lost or corrupted stop frame is repeated at the next tick,
+    as before), when ``interval`` has passed since the last write (the VESC's own timeout
+    stays fed), and after the transport reconnected or dropped a write (the VESC's state
+    is then unknown). Otherwise it is held: the VESC already runs it.
+    """
+
+    def __init__(self, interval: float) -> None:
+        self.interval = interval
+        self.held = 0
+        self._last: VescCommand | None = None
+        self._last_time = -math.inf
+        self._reconnects = -1
+
+    def due(self, command: VescCommand, now: float, reconnects: int) -> bool:
+        """Whether ``command`` must be written at ``now``."""
+        if (
+            command.is_stop
+            or command != self._last
+            or reconnects != self._reconnects
+            or now - self._last_time >= self.interval
+        ):
+            return True
+        self.held += 1
+        return False
+
+    def wrote(self, command: VescCommand, written: float | None, reconnects: int) -> None:
+        """The outcome of a write: ``written`` is its time, None when it was dropped."""
+        if written is None:
+            self._last = None  # the VESC may not have it: the next output goes out
+            return
+        self._last = command
+        self._last_time = written
+        self._reconnects = reconnects
+
+
 @dataclass
 class RuntimeStats(CycleListener):
     """What the health summary reports; the latency figures listen to the cycle's outputs."""
@@ -152,7 +191,8 @@ class RuntimeStats(CycleListener):
 
     def on_output(self, output: OutputStep, scan: LaserScan | None, written: float | None) -> None:
         if written is None:
-            self.commands_dropped += 1
+            if not output.held:
+                self.commands_dropped += 1
             return
         self.frames.tick()
         if scan is not None:
@@ -200,6 +240,7 @@ class Runtime:
         # fast_acquire: an uncontended acquire does not yield to the event loop, so a
         # command is not held back behind whatever else is ready (the next LIDAR batch).
         self._send_lock = anyio.Lock(fast_acquire=True)
+        self.resend = ResendPolicy(cfg.vesc.resend_interval)
         self._stop_reason: str | None = None
         self.exit_code: int | None = None
         self.ready = anyio.Event()
@@ -230,7 +271,13 @@ class Runtime:
         """
         async with self._send_lock:
             pending = self.cycle.output(now, cause, scan)
-            written = await self.vesc.send(pending.command)
+            command, vesc = pending.command, self.vesc
+            reconnects = vesc.counters.reconnects
+            if not self.resend.due(command, now, reconnects):
+                self.cycle.sent(pending, None, held=True)
+                return
+            written = await vesc.send(command)
+            self.resend.wrote(command, written, reconnects)
         # (A write cancelled at shutdown loses this output; no later one exists.)
         self.cycle.sent(pending, written)
 
@@ -247,6 +294,7 @@ class Runtime:
             await self.vesc.wait_connected()
             async with self._send_lock:
                 written = await self.vesc.send(command)
+                self.resend.wrote(command, written, self.vesc.counters.reconnects)
         log.warning(
             "runtime.zero_sent"
             if not scope.cancelled_caught and written is not None
@@ -405,6 +453,7 @@ class Runtime:
                 "commands": s.commands_dropped,
             },
             "overruns": self.output_loop.overruns,
+            "commands_held": self.resend.held,
             "active": self.stack.arbiter.active,
             "safety": self.stack.safety.state.value,
             "safety_reason": self.stack.safety.status.reason.value,

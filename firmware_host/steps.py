@@ -141,7 +141,8 @@ class OutputStep:
     """One output: the arbiter's command at ``t``, numbered like the steps (``/arbiter/output``).
 
     ``cause`` is ``side``, ``cone``, ``tick`` or ``joystick``; ``seq`` the causing scan's;
-    ``sent`` False when the transport dropped the frame.
+    ``sent`` False when no frame was written: the transport dropped it, or (``held``) the
+    VESC already had this command and its re-send was not yet due.
     """
 
     t: float
@@ -152,6 +153,7 @@ class OutputStep:
     cause: str | None = None
     seq: int | None = None
     sent: bool = True
+    held: bool = False
 
 
 # --------------------------------------------------------------------------- JSON

@@ -149,7 +149,9 @@ class VescSerialTransport(VescTransport):
             VescFirmwareError: the VESC's firmware cannot be decoded by this driver, only
                 with ``raise_on_refusal``; otherwise it is refused and retried.
         """
-        self._lock = anyio.Lock()
+        # fast_acquire: an uncontended acquire does not yield to the event loop, so a
+        # command is written at once, not after whatever else is ready.
+        self._lock = anyio.Lock(fast_acquire=True)
         backoff = self.reconnect_min
         outage_logged = False
         while True:
@@ -436,7 +438,15 @@ class VescSerialTransport(VescTransport):
         fd = self._fd
         if fd is None:
             raise OSError(errno.ENODEV, "the serial port is closed")
-        view = memoryview(data)
+        # One os.write for the whole command (both frames); the deadline is set up only
+        # when the port's buffer is full, which is rare.
+        try:
+            n = os.write(fd, data)
+        except BlockingIOError:
+            n = 0
+        if n == len(data):
+            return
+        view = memoryview(data)[n:]
         # TimeoutError is an OSError: a stalled write takes the reconnect path.
         with anyio.fail_after(self.write_timeout):
             while view:

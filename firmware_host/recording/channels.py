@@ -607,7 +607,8 @@ class Channels:
 
         ``extra`` goes into the message too: the runtime adds ``op`` (the step number),
         ``cause`` (``side``, ``cone``, ``tick``, ``joystick``), the causing scan's ``seq``
-        and ``sent`` (False when the VESC transport dropped the frame).
+        ``sent`` (False when no frame was written) and ``held`` (True when that was
+        because the VESC already had this command and its re-send was not due).
         """
         if self._output.has_sinks():
             body = {"t": t, "speed": float(speed), "steering": float(steering), "active": active}

@@ -134,7 +134,13 @@ class ChannelsListener(CycleListener):
 
     def on_output(self, output: OutputStep, scan: LaserScan | None, written: float | None) -> None:
         # Also when the frame was dropped: the arbiter's limits stage moved on anyway.
-        body = {"op": output.op, "cause": output.cause, "seq": output.seq, "sent": output.sent}
+        body = {
+            "op": output.op,
+            "cause": output.cause,
+            "seq": output.seq,
+            "sent": output.sent,
+            "held": output.held,
+        }
         self._defer(
             self.channels.output, output.t, output.speed, output.steering, output.active, body
         )

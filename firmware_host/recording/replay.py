@@ -354,7 +354,7 @@ def replay_steps(
                 cycle.check(item.t, op=item.op)
             case OutputStep():
                 pending = cycle.output(item.t, item.cause, op=item.op, seq=item.seq)
-                cycle.sent(pending, item.t if item.sent else None)
+                cycle.sent(pending, item.t if item.sent else None, held=item.held)
             case SubmitStep():
                 cycle.submit(item.input, Drive(item.speed, item.steering), item.t, op=item.op)
             case GateStep():

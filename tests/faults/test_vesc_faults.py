@@ -124,7 +124,11 @@ async def test_vesc_garbage_partial_frames_bad_crc(tmp_path: Path) -> None:
         # And noise the other way: junk before every reply the VESC sends.
         core.garbage = b"\x00\xff\x02\x07\x11"
 
-    async with rig(tmp_path, prepare=prepare) as r:
+    # Every tick writes (no unchanged command held back): the simulated VESC, unlike the
+    # firmware, has no byte timeout, so a partial fake header holds the polls behind it
+    # until the next command's bytes arrive, and the test counts frames through the noise.
+    every_tick = {"vesc": {"resend_interval": 0.01}}
+    async with rig(tmp_path, prepare=prepare, sections=every_tick) as r:
         noise = noises[0]
         vesc = r.runtime.vesc
         assert isinstance(vesc, VescSerialTransport)
