@@ -37,9 +37,11 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import gc
 import math
 import signal
 import sys
+import time
 import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -176,6 +178,57 @@ class ResendPolicy:
         self._reconnects = reconnects
 
 
+class GcPacer:
+    """The garbage collector run between control events, never inside one.
+
+    :meth:`start` (once the runtime is ready) collects, freezes what start-up allocated
+    (configuration, tables, modules: it lives as long as the process, and the collector
+    no longer walks it) and turns automatic collection off. :meth:`step`, which the
+    output loop calls right after its write, runs the generation CPython would have run
+    by now, by the same allocation thresholds, so no collection lands between a scan's
+    last packet and its command. :meth:`stop` undoes it all.
+    """
+
+    def __init__(self) -> None:
+        self.collections = [0, 0, 0]
+        self.pause = Histogram()  # s per collection
+        self._active = False
+        self._was_enabled = True
+
+    def start(self) -> None:
+        """Collect, freeze the survivors, and take collection off the allocator."""
+        if self._active:
+            return
+        gc.collect()
+        gc.freeze()
+        self._was_enabled = gc.isenabled()
+        gc.disable()
+        self._active = True
+
+    def step(self) -> None:
+        """Collect the youngest generations that are due (no-op when none is)."""
+        if not self._active:
+            return
+        c0, c1, c2 = gc.get_count()
+        t0, t1, t2 = gc.get_threshold()
+        if c0 < t0:
+            return
+        generation = (2 if c2 >= t2 else 1) if c1 >= t1 else 0
+        t = time.perf_counter()
+        gc.collect(generation)
+        self.pause.add(time.perf_counter() - t)
+        self.collections[generation] += 1
+
+    def stop(self) -> None:
+        """Automatic collection as it was, the frozen objects collectable again."""
+        if not self._active:
+            return
+        self._active = False
+        gc.unfreeze()
+        if self._was_enabled:
+            gc.enable()
+
+
 @dataclass
 class RuntimeStats(CycleListener):
     """What the health summary reports; the latency figures listen to the cycle's outputs."""
@@ -241,6 +294,7 @@ class Runtime:
         # command is not held back behind whatever else is ready (the next LIDAR batch).
         self._send_lock = anyio.Lock(fast_acquire=True)
         self.resend = ResendPolicy(cfg.vesc.resend_interval)
+        self.gc = GcPacer()
         self._stop_reason: str | None = None
         self.exit_code: int | None = None
         self.ready = anyio.Event()
@@ -353,6 +407,7 @@ class Runtime:
             log.warning("safety.state", state=status.state.value, reason=status.reason.value)
         await self.send_output(now, cause="tick")
         self.cycle.telemetry(now, self.vesc.telemetry)
+        self.gc.step()  # after the write: the next scan is tens of ms away
 
     async def _teleop_task(
         self, *, task_status: TaskStatus[None] = anyio.TASK_STATUS_IGNORED
@@ -454,6 +509,10 @@ class Runtime:
             },
             "overruns": self.output_loop.overruns,
             "commands_held": self.resend.held,
+            "gc": {
+                "collections": list(self.gc.collections),
+                "max_ms": self.gc.pause.window_ms()["max"],
+            },
             "active": self.stack.arbiter.active,
             "safety": self.stack.safety.state.value,
             "safety_reason": self.stack.safety.status.reason.value,
@@ -534,6 +593,7 @@ class Runtime:
                     close()
                 except Exception as exc:  # a failing closer must not hide the exit code
                     log.error("runtime.close_failed", error=repr(exc))
+            self.gc.stop()
             await self.receiver.aclose()
             flush_logs()
         self.exit_code = code
@@ -570,6 +630,7 @@ class Runtime:
                 vesc_timeout_assumed_s=self.cfg.vesc.firmware_timeout,
             )
             _warn_on_vesc_timeout(self.cfg.vesc.firmware_timeout)
+            self.gc.start()
         # Only a signal cancels the group without an exception.
         return EXIT_OK if self._stop_reason is not None else EXIT_FAULT
 

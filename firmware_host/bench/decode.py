@@ -16,6 +16,10 @@ per-packet ``StreamDecoder`` and its ``ScanDecoder`` on the same rotation-sized 
 the baseline. Passes of ours and of the baseline alternate, so both see the same
 neighbours on a shared machine, and each figure is the median pass.
 
+Like with like (``decode_3d_pkts_per_s``): our codec alone (``VelodyneDecoder.decode_many``)
+turning the same rotation-sized batches into 3-D points (x, y, z, intensity, ring, time
+per record), the work velodyne-decoder does, without the runtime's projection and scans.
+
 One capture writes product byte 0x21 (VLP-16 firmware before 3.0.29); velodyne-decoder
 refuses it with a VLP-16 model configured, so that byte is set to VLP-16's 0x22 in memory,
 for both decoders.
@@ -157,6 +161,26 @@ def project_pass(cfg: Config, packets: PacketSet, batch: int) -> float:
     return elapsed
 
 
+def points_3d_pass(packets: PacketSet, batch: int) -> float:
+    """Seconds for our codec to turn every packet into 3-D points, ``batch`` per call."""
+    from drivers.velodyne.codec import VelodyneDecoder
+
+    dec = VelodyneDecoder("VLP-16")
+    buffers = [
+        (b"".join(seg[i : i + batch]), len(seg[i : i + batch]))
+        for seg in packets.segments
+        for i in range(0, len(seg), batch)
+    ]
+    points = 0
+    t0 = time.perf_counter()
+    for buf, n in buffers:
+        points += int(np.count_nonzero(dec.decode_many(buf, n).valid))
+    elapsed = time.perf_counter() - t0
+    if points == 0:
+        raise RuntimeError("the codec produced no point from the benchmark packets")
+    return elapsed
+
+
 def velodyne_decoder_passes(
     packets: PacketSet, batch: int
 ) -> tuple[dict[str, Callable[[], float]], str | None]:
@@ -232,6 +256,7 @@ def bench_decode(
     passes: dict[str, Callable[[], float]] = {
         "batched": lambda: project_pass(cfg, packets, batch),
         "per_packet": lambda: project_pass(cfg, packets, 1),
+        "points_3d": lambda: points_3d_pass(packets, batch),
     }
     theirs, reason = velodyne_decoder_passes(packets, batch)
     passes.update({f"vd_{k}": v for k, v in theirs.items()})
@@ -252,6 +277,7 @@ def bench_decode(
     result: dict[str, Any] = {
         "decode_pkts_per_s": round(ours, 1),
         "decode_pkts_per_s_per_packet": round(_median_rate(n, times["per_packet"]), 1),
+        "decode_3d_pkts_per_s": round(_median_rate(n, times["points_3d"]), 1),
         "decode_batch_packets": batch,
         "decode_packets": packets.describe(),
         "decode_packets_source": packets.source,
@@ -266,11 +292,17 @@ def bench_decode(
         result["decode_ratio_vs_velodyne_decoder"] = (
             round(ours / best, 3) if best > 0 and math.isfinite(best) else None
         )
+        scan = paths.get("scan")  # the same batches, to 3-D points
+        result["decode_3d_ratio_vs_velodyne_decoder"] = (
+            round(result["decode_3d_pkts_per_s"] / scan, 3) if scan else None
+        )
     else:
         result["velodyne_decoder_pkts_per_s"] = None
         result["velodyne_decoder_paths"] = None
         result["decode_ratio_vs_velodyne_decoder"] = None
+        result["decode_3d_ratio_vs_velodyne_decoder"] = None
         result["reasons"] = {
+            "decode_3d_ratio_vs_velodyne_decoder": "no baseline: " + str(reason),
             "velodyne_decoder_pkts_per_s": reason,
             "velodyne_decoder_paths": reason,
             "decode_ratio_vs_velodyne_decoder": "no baseline: " + str(reason),

@@ -26,6 +26,7 @@ until ``min_scans`` scan-caused frames (and at least ``min_duration`` s), or
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -59,6 +60,9 @@ class LatencySpec:
     trigger: str = "sector"
     recording: bool = False
     uvloop: bool = False
+    #: Pin the runtime (this thread, which runs its event loop) to this CPU once the
+    #: simulated car has started (it stays unpinned), as the unit's ``CPUAffinity=``.
+    cpu: int | None = None
     warmup: float = 2.0
     min_scans: int = 1000
     min_duration: float = 5.0
@@ -216,6 +220,8 @@ async def _drive(
         if not await session.ready(40.0):
             got.error = "the runtime did not start within 40 s (see the run's logs)"
             return got
+        if spec.cpu is not None:
+            os.sched_setaffinity(0, {spec.cpu})  # 0: the calling thread only
         await anyio.sleep(spec.warmup)
         # Fresh histograms: the warm-up (first rotation, dead-man, first fits) is left out.
         runtime.stats.latency = got.latency
@@ -280,7 +286,11 @@ def run_latency(
         out / "simside.jsonl",
     )
     backend_options = {"use_uvloop": True} if spec.uvloop else {}
-    got = anyio.run(_drive, cfg, spec, car, on_progress, backend_options=backend_options)
+    affinity = os.sched_getaffinity(0)
+    try:
+        got = anyio.run(_drive, cfg, spec, car, on_progress, backend_options=backend_options)
+    finally:
+        os.sched_setaffinity(0, affinity)
     notes: list[str] = []
     hil: dict[str, float | int | None] | None = None
     if timing.exists() and got.frames:

@@ -79,14 +79,20 @@ def _health_rates(lines: list[str]) -> list[float]:
     return rates
 
 
-def run_cpu(return_mode: str, workdir: Path, warmup: float, window: float) -> CpuResult:
-    """Measure ``racecar run`` against ``racecar simcar``; ``return_mode`` single or dual."""
+def run_cpu(
+    return_mode: str, workdir: Path, warmup: float, window: float, cpu: int | None = None
+) -> CpuResult:
+    """Measure ``racecar run`` against ``racecar simcar``; ``return_mode`` single or dual.
+
+    ``cpu``: pin the runtime to that CPU (as the unit's ``CPUAffinity=``); the simulated
+    car stays unpinned.
+    """
     import psutil
 
     from firmware_host.sim_session import free_udp_port
 
     res = CpuResult(return_mode)
-    out = workdir / f"cpu-{return_mode}"
+    out = workdir / (f"cpu-{return_mode}" + ("" if cpu is None else f"-pinned{cpu}"))
     out.mkdir(parents=True, exist_ok=True)
     port = free_udp_port()
     cfg = bench_config(out, port, LatencySpec(f"cpu-{return_mode}"))
@@ -116,6 +122,8 @@ def run_cpu(return_mode: str, workdir: Path, warmup: float, window: float) -> Cp
                 stderr=subprocess.STDOUT,
                 start_new_session=True,
             )
+            if cpu is not None:
+                os.sched_setaffinity(rt.pid, {cpu})
             if not _wait_for(run_log, "runtime.ready", 40.0, rt):
                 res.error = f"racecar run did not become ready (see {run_log})"
                 return res

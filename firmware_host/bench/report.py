@@ -37,6 +37,13 @@ EXTRA_KEYS: tuple[str, ...] = (
     "cpu_packets_per_s",
     "velodyne_decoder_paths",
     "decode_batch_packets",
+    "decode_3d_pkts_per_s",
+    "decode_3d_ratio_vs_velodyne_decoder",
+    "pinned_cpu",
+    "latency_scan_to_vesc_ms_pinned",
+    "latency_hil_ms_pinned",
+    "loop_lateness_ms_pinned",
+    "cpu_percent_one_core_pinned",
 )
 
 
@@ -155,6 +162,12 @@ def _rows(figs: dict[str, Any]) -> list[tuple[str, str, list[str]]]:
             _num(figs.get("decode_ratio_vs_velodyne_decoder")),
             ["decode_ratio_vs_velodyne_decoder"],
         ),
+        ("decode to 3-D points, ours (pkt/s)", _num(figs.get("decode_3d_pkts_per_s")), []),
+        (
+            "3-D ratio vs velodyne-decoder scan",
+            _num(figs.get("decode_3d_ratio_vs_velodyne_decoder")),
+            [],
+        ),
         (
             "scan -> VESC, in-process",
             _hist(figs.get("latency_scan_to_vesc_ms")),
@@ -184,6 +197,20 @@ def _rows(figs: dict[str, Any]) -> list[tuple[str, str, list[str]]]:
         ),
         ("HIL, recording on", _hist(figs.get("latency_hil_ms_recording")), []),
     ]
+    pinned = figs.get("pinned_cpu")
+    if pinned is not None:
+        pcpu = figs.get("cpu_percent_one_core_pinned") or {}
+        rows += [
+            (
+                f"scan -> VESC, pinned to CPU {pinned}",
+                _hist(figs.get("latency_scan_to_vesc_ms_pinned")),
+                [],
+            ),
+            ("HIL, pinned", _hist(figs.get("latency_hil_ms_pinned")), []),
+            ("loop lateness, pinned", _hist(figs.get("loop_lateness_ms_pinned")), []),
+            ("CPU, single return, pinned", f"{_num(pcpu.get('single'))} %", []),
+            ("CPU, dual return, pinned", f"{_num(pcpu.get('dual'))} %", []),
+        ]
     if figs.get("latency_scan_to_vesc_ms_uvloop") is not None:
         rows += [
             ("scan -> VESC, uvloop", _hist(figs.get("latency_scan_to_vesc_ms_uvloop")), []),

@@ -3,6 +3,7 @@
   racecar bench                      the full run (a few minutes)
   racecar bench --quick              a short run (under a minute; fewer samples)
   racecar bench --json bench.json    also write the figures as JSON
+  racecar bench --cpu 1              also measure with the runtime pinned to CPU 1
 
 Every figure is measured in this one command, against its baseline in the same
 run, because shared machines are noisy: decode throughput next to
@@ -13,12 +14,15 @@ here, simulated car in another process), with sector-triggered control and with
 full rotations, with recording on and off; the output loop's lateness; the
 runtime's CPU and peak RSS as its own process (``racecar run`` against
 ``racecar simcar``) at single (754 packets/s) and dual return (1508); the VESC
-codec's cost per frame. The table shows each figure next to its goal.
+codec's cost per frame. The table shows each figure next to its goal. With
+``--cpu N`` the latency and CPU runs are repeated with the runtime pinned to CPU N
+(what the unit's ``CPUAffinity=`` does), and both are reported.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import shlex
 import sys
 import tempfile
@@ -83,6 +87,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--uvloop",
         action="store_true",
         help="also measure the latencies with uvloop as the event loop (needs uvloop)",
+    )
+    parser.add_argument(
+        "--cpu",
+        metavar="N",
+        type=int,
+        help="also run the latency and CPU measurements with the runtime pinned to CPU N "
+        "(as the unit's CPUAffinity=); both are reported",
     )
     parser.add_argument(
         "--captures",
@@ -165,6 +176,14 @@ def run(args: argparse.Namespace) -> int:
     from firmware_host.logs import configure_logging
 
     plan = QUICK if args.quick else FULL
+    pin: int | None = args.cpu
+    if pin is not None and pin not in os.sched_getaffinity(0):
+        print(
+            f"racecar bench: --cpu {pin} is not a CPU this process may use "
+            f"({sorted(os.sched_getaffinity(0))})",
+            file=sys.stderr,
+        )
+        return 2
     workdir = args.workdir or Path(tempfile.mkdtemp(prefix="racecar-bench-"))
     workdir.mkdir(parents=True, exist_ok=True)
     log_file = (workdir / "bench.jsonl").open("w")
@@ -194,6 +213,8 @@ def run(args: argparse.Namespace) -> int:
         "decode_ratio_vs_velodyne_decoder",
         "velodyne_decoder_paths",
         "decode_batch_packets",
+        "decode_3d_pkts_per_s",
+        "decode_3d_ratio_vs_velodyne_decoder",
     ):
         doc.put(key, dec[key], reasons.get(key))
     doc.notes.append(
@@ -232,6 +253,31 @@ def run(args: argparse.Namespace) -> int:
             + (" (--quick)" if args.quick else "")
         )
     doc.notes.append(f"latency runs: the sim car streamed {main.packets_per_s} packets/s")
+
+    pin_keys = (
+        "latency_scan_to_vesc_ms_pinned",
+        "latency_hil_ms_pinned",
+        "loop_lateness_ms_pinned",
+    )
+    doc.put("pinned_cpu", pin, "not measured: pass --cpu N")
+    if pin is not None:
+        pinned = lat(
+            latency.LatencySpec(
+                f"sector-pinned{pin}",
+                cpu=pin,
+                min_scans=plan.min_scans,
+                min_duration=plan.latency_min_s,
+                warmup=plan.warmup_s,
+                max_duration=plan.latency_max_s,
+            )
+        )
+        failed |= pinned.error is not None
+        doc.put(pin_keys[0], *_hist_or_null(pinned.latency, pinned.error))
+        doc.put(pin_keys[1], *_hist_or_null(pinned.hil, pinned.error))
+        doc.put(pin_keys[2], pinned.lateness, pinned.error or "no ticks")
+    else:
+        for key in pin_keys:
+            doc.put(key, None, "not measured: pass --cpu N")
 
     rot = lat(
         latency.LatencySpec(
@@ -308,6 +354,7 @@ def run(args: argparse.Namespace) -> int:
             doc.put(key, None, "not measured: pass --uvloop")
 
     cpu: dict[str, Any] = {}
+    cpu_pinned: dict[str, Any] = {"single": None, "dual": None}
     rates: dict[str, Any] = {}
     rss: list[float] = []
     cpu_why: list[str] = []
@@ -324,6 +371,16 @@ def run(args: argparse.Namespace) -> int:
             if r.error:
                 failed = True
                 cpu_why.append(f"{mode}: {r.error}")
+            if pin is not None:
+                # Right after the unpinned window: both see about the same machine.
+                say(f"cpu: the same, runtime pinned to CPU {pin} ...")
+                rp = process.run_cpu(mode, workdir, plan.cpu_warmup_s, plan.cpu_window_s, pin)
+                cpu_pinned[mode] = rp.cpu_percent
+                if rp.rss_peak_mb is not None:
+                    rss.append(rp.rss_peak_mb)
+                if rp.error:
+                    failed = True
+                    cpu_why.append(f"{mode}, pinned: {rp.error}")
         doc.notes.append(
             f"cpu: {plan.cpu_window_s:g} s windows after {plan.cpu_warmup_s:g} s of warm-up"
         )
@@ -332,6 +389,11 @@ def run(args: argparse.Namespace) -> int:
         rates = {"single": None, "dual": None}
         cpu_why.append(f"psutil is not installed ({exc}); pip install 'racecar-runtime[bench]'")
     doc.put("cpu_percent_one_core", cpu, "; ".join(cpu_why) or "not measured")
+    doc.put(
+        "cpu_percent_one_core_pinned",
+        cpu_pinned if pin is not None else None,
+        "; ".join(cpu_why) or "not measured: pass --cpu N",
+    )
     doc.put("cpu_packets_per_s", rates, "; ".join(cpu_why) or "no health lines in the window")
     doc.put(
         "rss_mb",
