@@ -573,6 +573,7 @@ class _Ctx:
         "_order",
         "_packet_bounds",
         "_per_packet",
+        "_per_packet_arrays",
         "_scratch",
         "any_dual",
         "arrival",
@@ -633,6 +634,7 @@ class _Ctx:
         self._packet_bounds = packet_bounds
         self._may_wrap: bool | None = None
         self._per_packet: tuple[list[float], list[float], list[float], list[float]] | None = None
+        self._per_packet_arrays: tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None = None
 
     def per_packet(self) -> tuple[list[float], list[float], list[float], list[float]]:
         """Per packet: bounds of its azimuths (low, high; exact or a little wide) and the
@@ -651,6 +653,19 @@ class _Ctx:
             f = self.frad
             self._per_packet = (lows, highs, f[0::_P].tolist(), f[_P - 1 :: _P].tolist())
         return self._per_packet
+
+    def per_packet_arrays(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """:meth:`per_packet` as float64 arrays."""
+        if self._per_packet_arrays is None:
+            lows, highs, firsts, lasts = self.per_packet()
+            f64 = np.float64
+            self._per_packet_arrays = (
+                np.array(lows, dtype=f64),
+                np.array(highs, dtype=f64),
+                np.array(firsts, dtype=f64),
+                np.array(lasts, dtype=f64),
+            )
+        return self._per_packet_arrays
 
     def packet_phases(self, p: int, start: float) -> FloatArray:
         """Rotor phase past ``start`` of packet ``p``'s positions (as ``phases``)."""
@@ -1323,36 +1338,36 @@ class RotationAssembler:
     def _plan_packets(self, w: _Window, ctx: _Ctx, plan: list[_Action]) -> None:
         """The per-record logic's result, packet by packet: only the packets where the
         window's start may be crossed (or the azimuth may jump) and the first packet
-        past its end are looked at record by record; the others by their bounds."""
+        past its end are looked at record by record; the others by their bounds, all
+        packets at once."""
         s = w.start
         end = w.end
         sector = not w.is_rotation
-        lows, highs, firsts, lasts = ctx.per_packet()
-        wraps: list[int] = []
-        over_pkts: list[int] = []
+        lows, highs, firsts, lasts = ctx.per_packet_arrays()
+        # The float64 arithmetic of ``phases``, per packet's first and last position.
+        ph0 = firsts - s
+        ph0 += _TWO_PI * (ph0 < 0.0)
+        ph1 = lasts - s
+        ph1 += _TWO_PI * (ph1 < 0.0)
+        before = np.empty_like(ph1)  # the phase of the position before each packet
+        before[0] = math.nan if w.last_phase is None else w.last_phase
+        before[1:] = ph1[:-1]
+        # Between packets: exact, from the records at the ends (nan compares False).
+        between = np.flatnonzero(ph0 < before - math.pi) * _P
+        # Phases not all (azimuth - start + one constant): record by record.
+        crossing = np.flatnonzero(((lows < s) & (s <= highs)) | (highs - lows > math.pi - 1e-6))
+        top = highs - s
+        top += _TWO_PI * (highs < s)
+        wraps: list[int] = between.tolist()
         cache: dict[int, FloatArray] = {}
-        last = w.last_phase
-        limit = math.pi - 1e-6
-        for p, (lo, hi, f0, f1) in enumerate(zip(lows, highs, firsts, lasts, strict=True)):
-            ph0 = f0 - s  # the float64 arithmetic of ``phases``
-            if ph0 < 0.0:
-                ph0 += _TWO_PI
-            if last is not None and ph0 < last - math.pi:
-                wraps.append(p * _P)  # between packets: exact, from the records at the ends
-            if (lo < s <= hi) or hi - lo > limit:
-                # Phases not all (azimuth - start + one constant): record by record.
-                pp = cache[p] = ctx.packet_phases(p, s)
-                inside = np.flatnonzero(pp[1:] < pp[:-1] - math.pi)
-                if inside.size:
-                    wraps.extend((inside + (p * _P + 1)).tolist())
-                top = float(pp.max()) if sector else 0.0
-            else:
-                top = hi - s + (_TWO_PI if hi < s else 0.0)
-            if sector and top > end:
-                over_pkts.append(p)  # may hold a position past the end
-            last = f1 - s
-            if last < 0.0:
-                last += _TWO_PI
+        for p in crossing.tolist():
+            pp = cache[p] = ctx.packet_phases(p, s)
+            inside = np.flatnonzero(pp[1:] < pp[:-1] - math.pi)
+            if inside.size:
+                wraps.extend((inside + (p * _P + 1)).tolist())
+            top[p] = float(pp.max()) if sector else 0.0
+        over_pkts: list[int] = np.flatnonzero(top > end).tolist() if sector else []
+        last = float(ph1[-1])
         wraps.sort()
 
         def first_over(a: int, b: int) -> int:
@@ -1443,6 +1458,21 @@ class RotationAssembler:
         lo = np.mod(faz[first].astype(np.float64) - w.start, _TWO_PI) - tol
         hi = np.mod(faz[last].astype(np.float64) - w.start, _TWO_PI) + tol
         cover = w.cover
+        # Usually every arc overlaps the one before (one sweep): merged at once, the same
+        # arc the loop below makes. Otherwise (a gap, a wrap) the loop, arc by arc.
+        if cover and cover[-1][0] <= float(lo[0]) <= cover[-1][1]:
+            cur_lo, cur_hi, rest = cover[-1][0], cover[-1][1], 0
+        else:
+            cur_lo, cur_hi, rest = float(lo[0]), float(hi[0]), 1
+        lo_r, hi_r = lo[rest:], hi[rest:]
+        reach = np.maximum.accumulate(np.concatenate(([cur_hi], hi_r)))[:-1]
+        if np.all(lo_r >= cur_lo) and np.all(lo_r <= reach):
+            merged = max(cur_hi, float(hi_r.max())) if hi_r.size else cur_hi
+            if rest == 0:
+                cover[-1][1] = merged
+            else:
+                cover.append([cur_lo, merged])
+            return
         for arc_lo, arc_hi in zip(lo.tolist(), hi.tolist(), strict=True):
             if cover and cover[-1][0] <= arc_lo <= cover[-1][1]:
                 cover[-1][1] = max(cover[-1][1], arc_hi)
