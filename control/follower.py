@@ -237,6 +237,8 @@ class WallFollower:
             bridge_length=p.bridge_length,
             bridge_depth=p.bridge_depth,
             view_range=p.lookahead_max + p.distance + 1.0,
+            beside_back=p.side_window,
+            beside_ahead=p.side_ahead,
         )
         self.fit_params = FitParams(method=p.fit)
         self._rng = np.random.default_rng(p.ransac_seed)
@@ -333,11 +335,16 @@ class WallFollower:
             reach = p.side_ahead + 1.0
         v_ref = self.last_drive.speed if self.last_drive is not None else p.speed
         la = lookahead(max(v_ref, min(p.min_speed, p.speed)), p)
+        # Far off the line, a goal on a circle of radius L would be nearly abeam: the car
+        # would head at the wall. No circle shorter than ``|e| / sin(approach_deg)`` is
+        # asked (pure pursuit's large-error fix; the gains only fall): a shorter one need
+        # not reach the path at all, and its first free point, abeam, is full lock toward
+        # the wall.
+        shortest = 0.5
         if line is not None:
-            # Far off the line, a goal on a circle of radius L would be nearly abeam: the
-            # car would head at the wall. Look far enough ahead that the approach is at
-            # most ``approach_deg`` (pure pursuit's large-error fix; the gains only fall).
-            la = max(la, abs(line.error(p.distance)) / math.sin(math.radians(p.approach_deg)))
+            slope = math.sin(math.radians(p.approach_deg))
+            shortest = max(shortest, abs(line.error(p.distance)) / slope)
+        la = max(la, shortest)
         beside = None
         last = self.line
         if last is not None and 0.0 <= scan.stamp - last.stamp <= p.max_gap:
@@ -348,6 +355,8 @@ class WallFollower:
             # (round a corner at the set distance) or a smaller one; failing both, the
             # middle of the free space on the look-ahead circle.
             for frac in (1.5, 2.0, 0.75, 0.5):
+                if la * frac < shortest:
+                    continue
                 target = goal(b, la * frac, self.road, beside)
                 if target is not None:
                     la *= frac
@@ -359,9 +368,9 @@ class WallFollower:
             return None
         # Pure pursuit cuts corners: round the end of a wall the arc to a far goal passes
         # inside it. The arc must keep ``clearance`` from every return; if it does not, a
-        # nearer goal on the same path (a shorter circle) is taken.
+        # nearer goal on the same path (a shorter circle, not below ``shortest``) is taken.
         rho = la
-        while not self._arc_clear(b, target) and rho > 0.5:
+        while not self._arc_clear(b, target) and rho * 0.8 >= shortest:
             rho *= 0.8
             nearer = goal(b, rho, self.road, beside)
             if nearer is None:

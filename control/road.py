@@ -76,6 +76,8 @@ class RoadParams:
     bridge_tolerance: float = 0.08  # m; how near the wall line the chain must come back
     spacing: float = 0.03  # m; the boundary is thinned to points this far apart
     object_size: float = 0.6  # m; a free-standing piece up to this wide is an obstacle
+    beside_back: float = 1.5  # m; the wall beside the car: points from this far behind ...
+    beside_ahead: float = 0.5  # m; ... to this far ahead of the rear axle
 
     @property
     def sigma(self) -> float:
@@ -247,30 +249,93 @@ def free_standing(
 
 def _bridge(
     x: FloatArray, y: FloatArray, r: FloatArray, th: FloatArray, p: RoadParams
-) -> tuple[FloatArray, FloatArray, int]:
+) -> tuple[FloatArray, FloatArray, BoolArray, int]:
+    """The chain with its gaps closed, in chain order, and ``cut[i]``: a step (not bridged)
+    follows point ``i`` of it."""
     n = x.size
-    if n < 3:
-        return x, y, 0
+    if n < 2:
+        return x, y, np.zeros(n, dtype=bool), 0
     jump = _steps(x, y, r, th, p)
-    if not np.any(jump):
-        return x, y, 0
+    cut = np.concatenate([jump, [False]])
+    if n < 3 or not np.any(jump):
+        return x, y, cut, 0
     gaps = _bridge_forward(x, y, jump, p)
     # The same from the other jamb: run on the reversed chain, map the indices back.
     rev = _bridge_forward(x[::-1].copy(), y[::-1].copy(), jump[::-1].copy(), p)
     gaps += [(n - 1 - j, n - 1 - k) for k, j in rev]
     if not gaps:
-        return x, y, 0
-    keep = np.ones(n, dtype=bool)
-    extra_x: list[FloatArray] = []
-    extra_y: list[FloatArray] = []
-    for k, j in gaps:
-        keep[k + 1 : j] = False
+        return x, y, cut, 0
+    # Gaps that overlap one taken already are left out: the chain stays in order.
+    taken: list[tuple[int, int]] = []
+    for k, j in sorted(gaps):
+        if not taken or k >= taken[-1][1]:
+            taken.append((k, j))
+    parts_x: list[FloatArray] = []
+    parts_y: list[FloatArray] = []
+    parts_c: list[BoolArray] = []
+    start = 0
+    for k, j in taken:
+        parts_x.append(x[start : k + 1])
+        parts_y.append(y[start : k + 1])
+        c = cut[start : k + 1].copy()
+        c[-1] = False  # the chord follows point k
+        parts_c.append(c)
         cx, cy = _chord(float(x[k]), float(y[k]), float(x[j]), float(y[j]), 0.05)
-        extra_x.append(cx)
-        extra_y.append(cy)
-    bx = np.concatenate([x[keep], *extra_x])
-    by = np.concatenate([y[keep], *extra_y])
-    return bx, by, len(gaps)
+        parts_x.append(cx)
+        parts_y.append(cy)
+        parts_c.append(np.zeros(cx.size, dtype=bool))
+        start = j
+    parts_x.append(x[start:])
+    parts_y.append(y[start:])
+    parts_c.append(cut[start:])
+    return (
+        np.concatenate(parts_x),
+        np.concatenate(parts_y),
+        np.concatenate(parts_c),
+        len(taken),
+    )
+
+
+def followed_pieces(x: FloatArray, y: FloatArray, cut: BoolArray, p: RoadParams) -> BoolArray:
+    """The points of the (bridged) chain that belong to the followed wall.
+
+    The wall beside the car is the piece (between steps) holding most of the points from
+    ``beside_back`` behind to ``beside_ahead`` ahead of the car on the followed side. The
+    pieces before it (behind) stay. After it the chain stays followed across a step to a
+    wall set back by at most ``bridge_depth`` from the jamb's line (or jutting toward the
+    car), and ends at the first step deeper than that, or where the wall left the view:
+    what is seen past the end of the followed wall (the far wall round a corner or across
+    a T-junction) is the opposite wall of the way on, which only counts for
+    ``clearance``. Without a wall beside the car every piece is followed.
+    """
+    n = x.size
+    keep = np.ones(n, dtype=bool)
+    if n == 0 or not np.any(cut):
+        return keep
+    piece = np.concatenate([[0], np.cumsum(cut[:-1])])
+    window = (x >= -p.beside_back) & (x <= p.beside_ahead) & (p.sigma * y > 0.05)
+    counts = np.bincount(piece[window], minlength=int(piece[-1]) + 1)
+    if counts.size == 0 or int(counts.max()) < 3:
+        return keep
+    beside = int(np.argmax(counts))
+    for i in (int(k) for k in np.flatnonzero(cut[:-1])):
+        if piece[i] < beside:
+            continue
+        if math.hypot(x[i], y[i]) < p.view_range - 0.2:
+            a = _tangent_start(x, y, i, 0.3, cut[:-1])
+            tx, ty = x[i] - x[a], y[i] - y[a]
+            norm = math.hypot(tx, ty)
+            if norm >= 0.05:
+                # The jamb's normal pointing away from the car: behind the wall is depth.
+                nx, ny = -ty / norm, tx / norm
+                if nx * x[i] + ny * y[i] < 0.0:
+                    nx, ny = -nx, -ny
+                depth = nx * (x[i + 1] - x[i]) + ny * (y[i + 1] - y[i])
+                if depth <= p.bridge_depth:
+                    continue  # the same wall, set back (or jutting out)
+        keep[i + 1 :] = False
+        break
+    return keep
 
 
 def boundary(scan: LaserScan, lo: float, hi: float, p: RoadParams, fp: FilterParams) -> Boundary:
@@ -284,19 +349,33 @@ def boundary(scan: LaserScan, lo: float, hi: float, p: RoadParams, fp: FilterPar
         r = running_median(r, p.smooth_bins)
     x, y = r * np.cos(th), r * np.sin(th)
     near = np.flatnonzero(r <= p.view_range)
+    # Free-standing objects (a person, a post, a bottle) are not road: the road is built
+    # from wall structure only, and what stands in the lane is the safety controller's to
+    # judge (it stops or slows the car). The gap an object leaves is bridged like a hole.
+    loose = near[free_standing(x[near], y[near], r[near], th[near], p)]
+    solid = np.ones(r.size, dtype=bool)
+    solid[loose] = False
+    near = near[solid[near]]
     near = near[followed_side(x[near], y[near], r[near], th[near], p)]
-    # Free-standing objects are not the wall (the gap they leave is bridged like a hole).
-    near = near[~free_standing(x[near], y[near], r[near], th[near], p)]
-    bx, by, bridged = _bridge(x[near], y[near], r[near], th[near], p)
+    bx, by, cut, bridged = _bridge(x[near], y[near], r[near], th[near], p)
+    wall = followed_pieces(bx, by, cut, p)
+    bx, by = bx[wall], by[wall]
     # Distances only need the points a few cm apart (the bins are 4 mm apart at 1 m).
     bx, by = _thin(bx, by, p.spacing)
-    ax, ay = _thin(x, y, p.spacing)
+    ax, ay = _thin(x[solid], y[solid], p.spacing)
     # Every bin of the scan, for the visibility test, small holes closed.
     n = scan.ranges.size
     angles = scan.angle_min + scan.angle_increment * np.arange(n, dtype=np.float64)
     ranges = np.asarray(scan.ranges, dtype=np.float64)
     with np.errstate(invalid="ignore"):
         ranges = np.where(np.isfinite(ranges) & (ranges > 0.0), ranges, np.inf)
+    if loose.size and n > 1 and scan.angle_increment != 0.0:
+        # An object hides no road: its bins read as no return, closed below with the
+        # chord between the returns either side (the wall behind it).
+        turn = 2.0 * math.pi * math.copysign(1.0, scan.angle_increment)
+        rel = np.mod(th[loose] - scan.angle_min, turn)
+        idx = np.rint(rel / scan.angle_increment).astype(np.int64)
+        ranges[idx[(idx >= 0) & (idx < n)]] = np.inf
     ranges = close_holes(angles, ranges, p.bridge_length)
     # Bins no packet covered (``LaserScan.covered``, where the scan carries it) are not
     # "no return": nothing was measured there, so nothing there is seen free.
