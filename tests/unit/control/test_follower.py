@@ -14,7 +14,7 @@ from control.messages import Drive
 from control.scan_filter import side_sector_angles
 from control.wall_fit import WallLine
 
-from .synth import Segment, corner, make_scan, rotated_wall, scan_from_ranges, wall
+from .synth import Segment, box, corner, make_scan, rotated_wall, scan_from_ranges, wall
 
 SIDES = [("left", 1.0), ("right", -1.0)]
 
@@ -317,3 +317,35 @@ def test_pursuit_never_follows_an_opposite_wall_joined_to_the_wall_ahead(
     opposite = ((-10.0, -s * 0.5), (3.1, -s * 0.5))
     _, d = _pursue(side, [followed, ahead, opposite], distance=0.8, speed=1.0)
     assert d.steering * s > 0.0  # toward the followed side (and round its end)
+
+
+@pytest.mark.parametrize(("side", "s"), [("left", 1.0), ("right", -1.0)])
+def test_pursuit_leaves_a_compact_object_in_the_lane_to_safety(side: str, s: float) -> None:
+    # A 6 cm post on the offset line 1.2 m ahead in a 3 m corridor: the road is the walls',
+    # so the goal and the steering are those of the walls alone (the safety controller
+    # stops for the post).
+    walls = [wall(s * 1.0), wall(-s * 2.0)]
+    _, clear = _pursue(side, walls)
+    f, d = _pursue(side, [*walls, *box(1.17, 1.23, -0.03, 0.03)])
+    assert d.steering == pytest.approx(clear.steering, abs=0.01)
+    assert f.plan is not None and f.plan.goal[1] == pytest.approx(0.0, abs=0.03)
+
+
+@pytest.mark.parametrize(("side", "s"), [("left", 1.0), ("right", -1.0)])
+def test_pursuit_does_not_follow_the_far_wall_round_a_narrow_corner(side: str, s: float) -> None:
+    # A 1.6 m corridor turns 90 deg toward the followed side; the followed wall ended
+    # 0.2 m behind the car, the new corridor's far wall is 1.4 m ahead. Following at
+    # 0.8 m (the centre line): the far wall is the new corridor's opposite wall, not the
+    # followed one, so a goal 0.8 m from the followed wall's end is found on the
+    # look-ahead circle itself, round the end toward the followed side (with the far
+    # wall followed too, no point of that circle was 0.8 m from both).
+    walls = [
+        ((-10.0, s * 0.8), (-0.2, s * 0.8)),
+        ((-0.2, s * 0.8), (-0.2, s * 10.0)),
+        ((1.4, -s * 0.8), (1.4, s * 10.0)),
+        ((-10.0, -s * 0.8), (1.4, -s * 0.8)),
+    ]
+    f, d = _pursue(side, walls, distance=0.8, speed=1.0)
+    assert f.plan is not None
+    assert f.plan.lookahead == pytest.approx(lookahead(1.0, f.params))
+    assert d.steering * s > 0.1
