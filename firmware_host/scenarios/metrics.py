@@ -20,8 +20,9 @@ Names (exactly these keys in ``summary.json``; see ``docs/scenarios.md``):
   car's U-turn length, ``turn_around_length``), and at the zero command the clearance
   ahead exceeded the safety controller's stop distance at the speed then plus
   :data:`FALSE_STOP_SLACK` (nothing was in the path within the stop distance), with no
-  ``[[obstacles]]`` entry that near ahead within the corridor widened by
-  ``safety.moving_margin`` (safety widens the path that much for what may move). A stop
+  ``[[obstacles]]`` entry ahead within that distance plus ``safety.moving_margin`` of the
+  car's footprint (safety widens its path that much for what may move, on whatever arc
+  it steers, so a person beside a turning car's straight corridor counts). A stop
   in front of a dead end (no steering frees a U-turn's length) is not false, however
   early it came: the car, which never reverses, had nowhere to go.
 - ``min_clearance_m``: the smallest gap between the car's footprint and any wall or
@@ -96,24 +97,25 @@ def _num(v: float) -> float | None:
     return float(v) if math.isfinite(v) else None
 
 
-def _person_ahead(
+def _person_near(
     world: World,
     pose: tuple[float, float, float],
     t: float,
-    front: float,
+    box: tuple[float, float, float, float],
     reach: float,
-    half_width: float,
 ) -> bool:
     """Whether an ``[[obstacles]]`` entry (a person, a thing that may move) is within
-    ``reach`` m ahead of the car's front at ``t``, within ``half_width`` of its centreline:
-    the footprint widened as safety widens it for what may move."""
+    ``reach`` m of the car's footprint ``box`` at ``t``, and not behind its front: the
+    berth safety keeps from what may move, on whatever arc the car steers."""
     x, y, yaw = pose
     c, s = math.cos(yaw), math.sin(yaw)
+    xmin, xmax, ymin, ymax = box
     for o in world.obstacles:
         ox, oy = o.position(t)
         lx = c * (ox - x) + s * (oy - y)
         ly = -s * (ox - x) + c * (oy - y)
-        if 0.0 <= lx - front <= reach + o.radius and abs(ly) <= half_width + o.radius:
+        gap = math.hypot(max(xmin - lx, 0.0, lx - xmax), max(ymin - ly, 0.0, ly - ymax))
+        if lx + o.radius >= xmax and gap - o.radius <= reach:
             return True
     return False
 
@@ -159,10 +161,10 @@ def run_metrics(scenario: Scenario, cfg: Config, world: World, record: RunRecord
             half_width=corridor,
         )
         limit = stop_distance(ev.speed_at_command, sp) + FALSE_STOP_SLACK
-        # Not false either when the car stopped beside an [[obstacles]] entry (a person):
+        # Not false either when the car stopped near an [[obstacles]] entry (a person):
         # safety keeps moving_margin from things that may move, wherever the car heads.
         pose = (float(truth.x[j]), float(truth.y[j]), float(truth.yaw[j]))
-        person = _person_ahead(world, pose, ev.t_command, front, limit, corridor + sp.moving_margin)
+        person = _person_near(world, pose, ev.t_command, box, limit + sp.moving_margin)
         false = clear_cmd > limit and not person and can_go((ev.x, ev.y, ev.yaw), ev.t)
         false_stops += int(false)
         events.append(

@@ -124,6 +124,21 @@ def test_stop_with_nothing_ahead_is_false(tmp_path: Path) -> None:
     assert m["stuck_s"] == pytest.approx(8.0 - 4.25, abs=0.15)
 
 
+def test_a_person_beside_the_straight_corridor_within_the_berth_excuses_a_stop(
+    tmp_path: Path,
+) -> None:
+    # At the zero command (front at x = 4.4375) a person stands 0.5 m ahead and 1.1 m to
+    # the left: outside the straight corridor widened by the berth (0.2 + 0.5 + 0.25 m),
+    # but 0.82 m from the footprint, within the stop distance (0.725 m) plus the berth.
+    # Safety keeps that berth on whatever arc the car steers: not a false stop.
+    _x, cmd = braking_run(tmp_path)
+    near = scenario(obstacles=[{"radius": 0.25, "x": 4.0 + FRONT + 0.5, "y": 1.1}])
+    assert compute(near, tmp_path, cmd)["false_stops"] == 0
+    # 3 m to the side it excuses nothing.
+    far = scenario(obstacles=[{"radius": 0.25, "x": 4.0 + FRONT + 0.5, "y": 3.0}])
+    assert compute(far, tmp_path, cmd)["false_stops"] == 1
+
+
 def test_stop_before_a_dead_end_is_not_false(tmp_path: Path) -> None:
     # A 2.4 m corridor closed 0.85 m ahead of the stopped car's front. The clearance at the
     # zero command (0.975 m) is more than the stop distance at 1 m/s plus the slack
