@@ -145,6 +145,15 @@ async def test_watchdog_withheld_while_the_output_loop_is_wedged(
                     sd.mark("X-WEDGE")
                     wedge.set()
                     await anyio.sleep(1.2)
+
+                    # Wedged until the live event loop has said so three times, however
+                    # slowly a loaded machine lets it (a longer wedge withholds longer).
+                    def status_while_wedged() -> int:
+                        texts = sd.texts()
+                        during = texts[texts.index("X-WEDGE") + 1 :]
+                        return sum(m.startswith("STATUS=") for m in during)
+
+                    await wait_for(lambda: status_while_wedged() >= 3, what="STATUS, wedged")
                     sd.mark("X-RELEASE")
                     release.set()
                     n = len(sd.messages)

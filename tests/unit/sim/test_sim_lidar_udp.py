@@ -23,12 +23,15 @@ async def test_sender_streams_decodable_vlp16_packets() -> None:
     sender = SimLidarSender(model, "127.0.0.1", port)
     got: list[bytes] = []
     try:
-        with anyio.move_on_after(5.0):
+        # Twenty packets however long the machine takes to send them (a run of a fixed
+        # duration sends none if the loop is starved past its end before it starts).
+        with anyio.move_on_after(10.0):
             async with anyio.create_task_group() as tg:
-                tg.start_soon(sender.run, 0.1)
+                tg.start_soon(sender.run)
                 while len(got) < 20:
                     await anyio.wait_readable(rx)
                     got.append(rx.recv(2048))
+                tg.cancel_scope.cancel()
     finally:
         rx.close()
     assert len(got) >= 20
@@ -56,5 +59,11 @@ async def test_sender_ignores_nobody_listening() -> None:
         load_world("open_room"), pose=lambda t: (1.5, 5.0, 0.0), flaws=LidarFlaws.ideal()
     )
     sender = SimLidarSender(model, "127.0.0.1", port)
-    await sender.run(0.05)
+    # Ten datagrams however long the machine takes (not a duration: see the test above).
+    with anyio.fail_after(10.0):
+        async with anyio.create_task_group() as tg:
+            tg.start_soon(sender.run)
+            while sender.sent + sender.send_errors < 10:  # noqa: ASYNC110 - a counter
+                await anyio.sleep(0.005)
+            tg.cancel_scope.cancel()
     assert sender.sent + sender.send_errors >= 10
