@@ -39,8 +39,7 @@ async def test_a_refused_firmware_after_a_replug_keeps_the_rest_running(tmp_path
             assert not vesc.connected
             # The rest keeps running: LIDAR scans, the joystick, the health line.
             packets = r.runtime.assembler.packets
-            await anyio.sleep(0.5)
-            assert r.runtime.assembler.packets > packets
+            await wait_for(lambda: r.runtime.assembler.packets > packets, 5.0)
             assert r.runtime.joystick.state.connected
             summary = r.runtime.summary(anyio.current_time())
             assert summary["vesc"] is False and "5.01" in summary["vesc_refused"]

@@ -28,7 +28,12 @@ import pytest
 
 from firmware_host.child_process import stop_process
 from firmware_host.config import default_sim_config, replace, to_toml
-from firmware_host.sim_session import free_udp_port, sim_config, simcar_command
+from firmware_host.sim_session import (
+    free_udp_port,
+    raise_car_priority,
+    sim_config,
+    simcar_command,
+)
 from tests.faults.harness import HOUR_US, TIMESTAMP_OFFSET, corridor_packets, stamp
 from tests.hil.runtime_rig import wait_for
 from tests.hil.test_runtime_process import child_env, racecar
@@ -163,6 +168,7 @@ async def _run_past_the_post(tmp_path: Path, mode: str) -> tuple[list[dict[str, 
         start_new_session=True,
         env=child_env(),
     )
+    raise_car_priority(simcar.pid)  # as the sim session does: it stands for hardware
     runtime = subprocess.Popen(  # noqa: ASYNC220 - returns at once; the test polls it
         racecar("run", "--config", str(config)),
         stdout=out,

@@ -71,10 +71,15 @@ async def test_closed_log_pipe_does_not_stop_the_car(tmp_path: Path) -> None:
                 # Health lines come every 0.2 s: several writes fail in this time.
                 await anyio.sleep(1.5)
                 assert proc.returncode is None, "the runtime ended when its log pipe closed"
-                # Still driving (a stop for a stalled loop on a loaded machine is allowed:
-                # the point is that the process lives on and drives).
-                after = rig.applied_since(t_closed + 1.0)
-                assert any(a.erpm > 0 for a in after), "the car stopped driving"
+                # Still driving, a second after the pipe closed or later (a stop for a
+                # stalled loop on a loaded machine is allowed: the point is that the
+                # process lives on and drives).
+                await wait_for(
+                    lambda: any(a.erpm > 0 for a in rig.applied_since(t_closed + 1.0)),
+                    limit=15,
+                    what="the car driving on after the pipe closed",
+                )
+                assert proc.returncode is None, "the runtime ended when its log pipe closed"
                 code, t_sig = await _stop(proc, rig)
             finally:
                 if proc.returncode is None:

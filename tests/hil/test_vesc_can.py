@@ -91,8 +91,9 @@ async def test_other_controllers_frames_are_ignored() -> None:
         await wait_for(lambda: vesc.counters.frames_received >= 10)
         assert vesc.telemetry is None
         await vesc.send_drive(100, 0.5)
-        await anyio.sleep(0.05)
-        assert other.commanded_erpm == 0.0 and other.counters.can_ignored >= 2
+        # Both frames reached the other controller (however slowly), which ignored them.
+        await wait_for(lambda: other.counters.can_ignored >= 2)
+        assert other.commanded_erpm == 0.0
 
 
 async def test_telemetry_goes_stale_when_vesc_stops() -> None:
