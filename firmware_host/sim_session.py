@@ -189,16 +189,16 @@ class SimulatedCar(Protocol):
     def summary(self) -> CarSummary: ...
 
 
-#: The simulated car's scheduling: the lowest real-time priority (``SCHED_RR`` 1), else
+#: The simulated car's scheduling: a low real-time priority (``SCHED_RR`` 2), else
 #: a nice value of -10, whichever this user may set (both need root or CAP_SYS_NICE; the
 #: real-time one also RLIMIT_RTPRIO). The car stands for hardware, whose sensor keeps
-#: its rate however busy the car's computer is: the car keeps real time and the runtime
-#: (at the user's own priority) is the one that competes for the CPU, which is what a
-#: HIL run judges. A nice value is not enough on a machine that other real-time-ish work
-#: shares (other cars at -10): the car then falls seconds behind and the runtime
-#: (rightly) stops for its stale packets. The kernel's real-time throttling keeps a
-#: runaway car from taking a whole core.
-CAR_RT_PRIORITY = 1
+#: its rate however busy the car's computer is, so it runs above the runtime (which
+#: ``racecar sim`` runs at the user's priority, and the tests at real-time priority 1,
+#: as its unit runs it on the car). A nice value is not enough on a machine that other
+#: such work shares (other cars at -10): the car then falls seconds behind and the
+#: runtime (rightly) stops for its stale packets. The kernel's real-time throttling
+#: keeps a runaway car from taking a whole core.
+CAR_RT_PRIORITY = 2
 CAR_NICE = -10
 
 
