@@ -154,7 +154,13 @@ class VescConfig:
     can_channel: str = setting("can0", "python-can channel", kind="name")
     can_bitrate: int = setting(500000, "CAN bit rate", min=10000, max=1000000)
     controller_id: int = setting(0, "the VESC's CAN controller id", min=0, max=254)
-    poll_hz: float = setting(50.0, "GET_VALUES poll rate", min=1.0, max=500.0)
+    poll_hz: float = setting(
+        20.0,
+        "GET_VALUES poll rate; safety reads the measured speed once per cone scan (10 a "
+        "second at 600 RPM), so 20 Hz gives each scan a sample at most 50 ms old",
+        min=1.0,
+        max=500.0,
+    )
     reply_timeout: float = setting(0.1, "s to wait for a GET_VALUES reply", min=0.005, max=2.0)
     telemetry_stale: float = setting(
         0.2,
@@ -570,6 +576,11 @@ def _cross_checks(cfg: Config) -> list[str]:
     if cfg.vesc.servo_min >= cfg.vesc.servo_max:
         errors.append(
             f"vesc.servo_min: must be below vesc.servo_max ({cfg.vesc.servo_min} >= {cfg.vesc.servo_max})"
+        )
+    if cfg.vesc.telemetry_stale < 2.0 / cfg.vesc.poll_hz:
+        errors.append(
+            f"vesc.telemetry_stale: must be at least two GET_VALUES periods (2 / vesc.poll_hz "
+            f"= {2.0 / cfg.vesc.poll_hz:g} s), or one late reply makes the speed stale"
         )
     timeout = cfg.vesc.firmware_timeout
     if timeout > 0.0 and cfg.vesc.resend_interval > 0.5 * timeout:

@@ -127,7 +127,8 @@ async def test_vesc_garbage_partial_frames_bad_crc(tmp_path: Path) -> None:
     # Every tick writes (no unchanged command held back): the simulated VESC, unlike the
     # firmware, has no byte timeout, so a partial fake header holds the polls behind it
     # until the next command's bytes arrive, and the test counts frames through the noise.
-    every_tick = {"vesc": {"resend_interval": 0.01}}
+    # The polls at 50 Hz, so 1.5 s carries enough replies through the noise to count.
+    every_tick = {"vesc": {"resend_interval": 0.01, "poll_hz": 50.0}}
     async with rig(tmp_path, prepare=prepare, sections=every_tick) as r:
         noise = noises[0]
         vesc = r.runtime.vesc
