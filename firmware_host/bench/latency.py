@@ -16,11 +16,17 @@ until ``min_scans`` scan-caused frames (and at least ``min_duration`` s), or
 - ``hil``: the simulated lidar's ``send`` of a scan's last packet -> the simulated VESC
   reading the resulting frame. Method: a receiver here maps each datagram's arrival time
   to its sensor timestamp; a listener on the runtime's control cycle gives, per
-  scan-caused frame, the scan (its ``received`` is that last packet's arrival) and the
-  write time; the sim side
-  records every datagram's send time by sensor timestamp and every command's read time.
-  The frame's HIL latency is the first VESC read at or after the write minus the send
-  time of the packet with that timestamp. Both processes read CLOCK_MONOTONIC.
+  scan-caused frame, the scan (its ``received`` is that last packet's arrival), the time
+  its output was computed (before the write) and its number among the commands the
+  transport wrote; the sim side records every datagram's send time by sensor timestamp
+  and the read time of every command frame it applied, in order (two per command: motor,
+  then servo). The frame's HIL latency is the read time of the command with that number
+  minus the send time of the packet with that timestamp. (Matching by time instead, the
+  first read after the write returned, picks the next command whenever the simulated
+  VESC reads a frame before the write call has returned, which is a command period late.)
+  If a read comes out earlier than its output was computed, the numbering is off (a lost
+  frame): then each frame takes the first read after its output was computed, and a note
+  says so. Both processes read CLOCK_MONOTONIC.
 """
 
 from __future__ import annotations
@@ -37,6 +43,7 @@ import numpy as np
 
 from control.messages import LaserScan
 from drivers.velodyne.udp import VelodyneReceiver
+from drivers.vesc.transport import TransportCounters
 from firmware_host.config import Config, default_sim_config, replace, to_toml
 from firmware_host.control_cycle import CycleListener
 from firmware_host.sim_session import (
@@ -162,7 +169,8 @@ def simside_command(
 
 @dataclass
 class _Collected:
-    frames: list[tuple[int, float]] = field(default_factory=list)  # (sensor ts, written)
+    # (sensor ts, output computed, command number on the wire)
+    frames: list[tuple[int, float, int]] = field(default_factory=list)
     latency: Histogram = field(default_factory=lambda: Histogram(_CAPACITY))
     data_age: Histogram = field(default_factory=lambda: Histogram(_CAPACITY))
     lateness: Histogram = field(default_factory=lambda: Histogram(_CAPACITY))
@@ -172,18 +180,21 @@ class _Collected:
 
 
 class _FrameTimes(CycleListener):
-    """Per scan-caused frame written: the scan's sensor timestamp and the write time."""
+    """Per scan-caused frame written: the scan's sensor timestamp, the time its output was
+    computed and its number among the commands written (``commands_sent`` counts them)."""
 
     def __init__(self, rx: StampingReceiver, got: _Collected) -> None:
         self.collecting = False
+        self.counters: TransportCounters | None = None
         self._stamps = rx.stamps
         self._frames = got.frames
 
     def on_output(self, output: OutputStep, scan: LaserScan | None, written: float | None) -> None:
-        if self.collecting and scan is not None and written is not None:
+        if self.collecting and scan is not None and written is not None and self.counters:
             ts = self._stamps.get(scan.received)
             if ts is not None:
-                self._frames.append((ts, written))
+                # Called right after the write: no other command went out in between.
+                self._frames.append((ts, output.t, self.counters.commands_sent - 1))
 
 
 async def _drive(
@@ -227,6 +238,7 @@ async def _drive(
         runtime.stats.latency = got.latency
         runtime.stats.data_age = got.data_age
         runtime.output_loop.lateness = got.lateness
+        frames.counters = runtime.vesc.counters
         frames.collecting = True
         t0 = anyio.current_time()
         p0 = rx.accepted
@@ -252,22 +264,29 @@ async def _drive(
 
 
 def hil_latency(
-    frames: list[tuple[int, float]], timing: Path
-) -> tuple[np.ndarray[Any, np.dtype[np.float64]], int]:
-    """HIL latencies (s) of ``frames`` from the sim side's timing file; and how many unmatched."""
+    frames: list[tuple[int, float, int]], timing: Path
+) -> tuple[np.ndarray[Any, np.dtype[np.float64]], int, bool]:
+    """HIL latencies (s) of ``frames`` from the sim side's timing file, how many frames were
+    unmatched, and whether the command numbering held (False: matched by time instead)."""
     data = np.load(timing)
-    send_ts, send_t, cmd_t = data["send_ts"], data["send_t"], np.sort(data["cmd_t"])
+    send_ts, send_t, reads = data["send_ts"], data["send_t"], data["cmd_t"]
     sent = dict(zip(send_ts.tolist(), send_t.tolist(), strict=True))
+    by_number = all(2 * k < reads.size and float(reads[2 * k]) >= began for _ts, began, k in frames)
+    ordered = np.sort(reads)
     out: list[float] = []
     unmatched = 0
-    for ts, written in frames:
+    for ts, began, k in frames:
         s = sent.get(ts)
-        i = int(np.searchsorted(cmd_t, written, side="left"))
-        if s is None or i >= cmd_t.size:
+        if by_number:
+            read = float(reads[2 * k])
+        else:
+            i = int(np.searchsorted(ordered, began, side="left"))
+            read = float(ordered[i]) if i < ordered.size else math.nan
+        if s is None or not math.isfinite(read):
             unmatched += 1
             continue
-        out.append(float(cmd_t[i]) - s)
-    return np.asarray(out, dtype=np.float64), unmatched
+        out.append(read - s)
+    return np.asarray(out, dtype=np.float64), unmatched, by_number
 
 
 def run_latency(
@@ -294,8 +313,13 @@ def run_latency(
     notes: list[str] = []
     hil: dict[str, float | int | None] | None = None
     if timing.exists() and got.frames:
-        values, unmatched = hil_latency(got.frames, timing)
+        values, unmatched, by_number = hil_latency(got.frames, timing)
         hil = array_summary_ms(values)
+        if not by_number:
+            notes.append(
+                f"{spec.name}: HIL frames matched by time (a read came before its output: "
+                "the command numbering did not hold)"
+            )
         if unmatched:
             notes.append(f"{spec.name}: {unmatched} of {len(got.frames)} frames not matched")
     return LatencyResult(

@@ -102,19 +102,25 @@ def test_goals_compare_the_right_way() -> None:
     assert verdicts["rss_mb"] is None
 
 
-def test_hil_latency_pairs_send_and_first_read_after_the_write(tmp_path: Path) -> None:
+def test_hil_latency_pairs_each_frame_with_its_command_read(tmp_path: Path) -> None:
     timing = tmp_path / "t.npz"
+    # Commands 0, 1 and 2 read (motor and servo frame each) in wire order; command 1's
+    # read (1.0125) comes before its write returned, which a match by time would miss.
     np.savez(
         timing,
         send_ts=np.array([100, 200, 300], dtype=np.int64),
         send_t=np.array([1.000, 1.010, 1.020]),
-        cmd_t=np.array([1.0125, 1.0035, 1.0300]),  # unsorted on purpose
+        cmd_t=np.array([1.0035, 1.0035, 1.0125, 1.0126, 1.0300, 1.0301]),
     )
-    # Frame for packet 100 written at 1.003 (read at 1.0035); packet 300 written at
-    # 1.025 (read at 1.030); packet 999 was never sent; a write after the last read.
-    frames = [(100, 1.003), (300, 1.025), (999, 1.0), (200, 1.05)]
-    values, unmatched = hil_latency(frames, timing)
-    assert unmatched == 2
+    # (sensor ts, output computed, command number); packet 999 was never sent.
+    frames = [(100, 1.002, 0), (200, 1.012, 1), (300, 1.025, 2), (999, 1.026, 2)]
+    values, unmatched, by_number = hil_latency(frames, timing)
+    assert by_number and unmatched == 1
+    assert np.allclose(values, [0.0035, 0.0025, 0.010])
+    # A read earlier than its output: the numbering is off, so matched by time.
+    frames = [(100, 1.002, 0), (300, 1.025, 1)]
+    values, unmatched, by_number = hil_latency(frames, timing)
+    assert not by_number and unmatched == 0
     assert np.allclose(values, [0.0035, 0.010])
 
 
