@@ -190,11 +190,12 @@ class _FrameTimes(CycleListener):
         self._frames = got.frames
 
     def on_output(self, output: OutputStep, scan: LaserScan | None, written: float | None) -> None:
-        if self.collecting and scan is not None and written is not None and self.counters:
+        c = self.counters
+        if self.collecting and scan is not None and written is not None and c is not None:
             ts = self._stamps.get(scan.received)
             if ts is not None:
                 # Called right after the write: no other command went out in between.
-                self._frames.append((ts, output.t, self.counters.commands_sent - 1))
+                self._frames.append((ts, output.t, c.commands_sent - 1))
 
 
 async def _drive(
