@@ -744,7 +744,8 @@ class _Ctx:
     def times(self) -> FloatArray:
         """Every record's estimated time by position (for ``keep_points``)."""
         assert self.batch is not None
-        t = np.repeat(np.asarray(self.base), _P) + self.batch.time_offset.astype(np.float64)
+        base = np.repeat(np.asarray(self.base, dtype=np.float64), _P)
+        t: FloatArray = base + self.batch.time_offset.astype(np.float64)
         order = self.order()
         return t if order is None else t[order]
 
