@@ -27,9 +27,16 @@ lie along them), less:
   the followed one (an inside corner) is, however far across it runs;
 - the points beyond ``view_range`` (the farthest radius asked about, plus ``distance``,
   is all the goal can be near);
-- free-standing objects: a piece of the chain at most ``object_size`` across and nearer
-  than the chain on both sides of it (a person, a post). Obstacles are safety's; the path
-  only keeps ``clearance`` from them, and the wall behind them is bridged like a hole.
+- past the wall beside the car, what is seen beyond its end (``followed_pieces``): after
+  a step deeper than ``bridge_depth``, or where the wall leaves the view, the chain is the
+  far wall of the way on (round a corner, across a T-junction), which only counts for
+  ``clearance``.
+
+Free-standing objects, pieces of the chain at most ``object_size`` across and nearer than
+the chain on both sides of them (a person, a post, a bottle), are not road at all: neither
+followed nor kept ``clearance`` from, and their bins are no return for the visibility test
+(the wall behind them is bridged like a hole). The road is the walls'; what stands in the
+lane is the safety controller's to judge, which stops or slows the car for it.
 
 **Gaps are bridged** when they are a recess, a doorway or a hole in a wall rather than a
 way on: where the chain of points steps away (a discontinuity), the wall's local direction
@@ -90,8 +97,9 @@ class Boundary:
     """What one scan says about the road.
 
     ``x, y``: the followed boundary (robot frame, sweep order, gaps bridged); ``ax, ay``:
-    every kept return of the sector (for ``clearance``); ``angles, ranges``: the sector's
-    bins (``inf`` for no return) for the visibility test; ``bridged``: gaps closed.
+    every kept return of the sector but free-standing objects' (for ``clearance``);
+    ``angles, ranges``: the sector's bins (``inf`` for no return, and for objects) for the
+    visibility test; ``bridged``: gaps closed.
     """
 
     x: FloatArray
