@@ -223,7 +223,7 @@ class CarProcess:
 
     It gets its own session, so a Ctrl-C to the terminal reaches the runtime only, and
     the runtime's stop comes first; and a higher priority (:func:`raise_car_priority`)
-    where this user may give it one (``priority`` says which it got). ``t0`` and the summary come from the car's JSON log
+    where this user may give it one. ``t0`` and the summary come from the car's JSON log
     lines (``sim.car.ready``, ``sim.car.stopped``); a car program that logs neither
     (the HIL scenario's car writes ``car.json``) leaves them None.
     """
@@ -231,8 +231,6 @@ class CarProcess:
     def __init__(self, command: Sequence[str], log: Path) -> None:
         self.command = list(command)
         self.log = log
-        #: What :func:`raise_car_priority` got for it, once started.
-        self.priority = ""
         self.proc: subprocess.Popen[bytes] | None = None
         self._events: dict[str, dict[str, Any]] = {}
         self._read_to = 0
@@ -250,7 +248,7 @@ class CarProcess:
                 self.command, stdout=out, stderr=subprocess.STDOUT, start_new_session=True
             )
         # Before the car's first packet: its threads, started later, inherit it.
-        self.priority = raise_car_priority(self.proc.pid)
+        raise_car_priority(self.proc.pid)
 
     def running(self) -> bool:
         """The process has not exited."""

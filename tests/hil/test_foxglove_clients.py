@@ -27,6 +27,8 @@ from typing import Any
 
 import pytest
 
+from tests.hil.runtime_rig import runs_as_deployed
+
 pytestmark = pytest.mark.hil
 
 SCRIPTS = Path(__file__).resolve().parents[1] / "foxglove"
@@ -125,7 +127,8 @@ class SimRun:
 @pytest.fixture(scope="module")
 def viz_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[SimRun, str]]:
     out = tmp_path_factory.mktemp("viz-sim")
-    run = SimRun(out, "--viz", "127.0.0.1:0", "--record", "--duration", "10")
+    with runs_as_deployed():  # a module's fixture: racecar sim inherits the priority
+        run = SimRun(out, "--viz", "127.0.0.1:0", "--record", "--duration", "10")
     try:
         url = run.wait_for("live view: ws://").split("live view: ", 1)[1].split()[0]
         # A viewer that joins late: the runtime is up and the wall follower drives.

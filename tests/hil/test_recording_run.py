@@ -71,6 +71,7 @@ from firmware_host.sim_session import (
     simulated_car_session,
     wait_for,
 )
+from tests.hil.runtime_rig import runs_as_deployed
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -159,7 +160,8 @@ async def _recorded_run(
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory: pytest.TempPathFactory) -> RecordedRun:
     out = tmp_path_factory.mktemp("recorded-run")
-    run: RecordedRun = anyio.run(_recorded_run, out)
+    with runs_as_deployed():  # a module's fixture: the per-test priority is not set yet
+        run: RecordedRun = anyio.run(_recorded_run, out)
     return run
 
 
