@@ -77,7 +77,7 @@ class SimCar:
         self.caster = RayCaster(world, max_range=opts.flaws.max_range)
         self.lidar = VLP16Model(
             self.caster,
-            pose=lambda _t: self.vehicle.pose(),
+            pose=self.vehicle.predicted_pose,
             mount=opts.mount,
             rpm=opts.rpm,
             flaws=opts.flaws,

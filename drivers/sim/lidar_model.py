@@ -46,8 +46,9 @@ Send times never go backwards (UDP on loopback keeps order).
 Batches. :meth:`VLP16Model.next_packets` makes ``count`` packets in one cast, at one
 pose and one obstacle time (the batch's mid time by default), as arrays
 (:class:`PacketBatch`); the flaws are the same as :meth:`~VLP16Model.next_packet`'s,
-drawn a batch at a time (same distributions, a different random stream). The lockstep
-scenario runner uses it (``firmware_host.scenarios.lockstep``).
+drawn a batch at a time (same distributions, a different random stream). The real-time
+sender (``drivers.sim.lidar``) and the lockstep scenario runner
+(``firmware_host.scenarios.lockstep``) use it.
 """
 
 from __future__ import annotations

@@ -144,6 +144,10 @@ class Vehicle:
         xmin, xmax, ymin, ymax = self.params.footprint_local()
         self._box = (xmin, xmax, ymin, ymax)
         self._seg = world.segments
+        # The segments' bounding boxes, for the per-step cull (the walls do not move).
+        seg = self._seg
+        self._seg_lo = np.minimum(seg[:, 0:2], seg[:, 2:4])
+        self._seg_hi = np.maximum(seg[:, 0:2], seg[:, 2:4])
         self._grid_points = self._footprint_samples()
         if self.in_collision(self._x, self._y, self._yaw, self._t):
             log.warning("vehicle.start_in_collision", x=self._x, y=self._y, yaw=self._yaw)
@@ -159,9 +163,9 @@ class Vehicle:
         """
         p = self.params
         if speed is not None:
-            speed = float(np.clip(speed, -p.max_speed, p.max_speed))
+            speed = _clamp(speed, -p.max_speed, p.max_speed)
         if steering is not None:
-            steering = float(np.clip(steering, -p.max_steering, p.max_steering))
+            steering = _clamp(steering, -p.max_steering, p.max_steering)
             self._servo_queue.append((self._t + p.servo_delay, steering))
         self._cmd = _Command(speed, steering, bool(brake))
 
@@ -190,6 +194,21 @@ class Vehicle:
         """The robot origin's world pose (x, y, yaw) now."""
         return (self._x, self._y, self._yaw)
 
+    def predicted_pose(self, t: float) -> tuple[float, float, float]:
+        """The pose at sim time ``t`` (a few ms from now), by arc extrapolation of the
+        current speed and steering: what the sensor sees while a batch of its packets
+        is cast at once."""
+        ds = self._v * (t - self._t)
+        dyaw = ds * math.tan(self._delta) / self.params.wheelbase
+        if abs(dyaw) > 1e-9:
+            radius = ds / dyaw
+            x = self._x + radius * (math.sin(self._yaw + dyaw) - math.sin(self._yaw))
+            y = self._y - radius * (math.cos(self._yaw + dyaw) - math.cos(self._yaw))
+        else:
+            x = self._x + ds * math.cos(self._yaw)
+            y = self._y + ds * math.sin(self._yaw)
+        return (x, y, self._yaw + dyaw)
+
     # ------------------------------------------------------------------ integration
 
     def advance(self, until: float, dt: float = 0.002) -> VehicleState:
@@ -212,7 +231,7 @@ class Vehicle:
             move_from = max(move_from, t_eff)
         d0 = self._delta
         max_dd = p.steering_rate * (t1 - move_from)
-        d1 = d0 + float(np.clip(self._servo_target - d0, -max_dd, max_dd))
+        d1 = d0 + _clamp(self._servo_target - d0, -max_dd, max_dd)
 
         v0 = self._v
         v1 = self._next_speed(v0, dt)
@@ -255,17 +274,17 @@ class Vehicle:
         p = self.params
         cmd = self._cmd
         if cmd.brake:
-            dv = float(np.clip(-v0, -p.max_decel * dt, p.max_decel * dt))
+            dv = _clamp(-v0, -p.max_decel * dt, p.max_decel * dt)
             return v0 + dv
         if cmd.speed is None:  # motor released: coast down
-            dv = float(np.clip(-v0, -p.coast_decel * dt, p.coast_decel * dt))
+            dv = _clamp(-v0, -p.coast_decel * dt, p.coast_decel * dt)
             return v0 + dv
         target = cmd.speed
         # Exact first-order lag over the step, then the acceleration limits.
         dv = (target - v0) * (1.0 - math.exp(-dt / p.speed_tau))
         speeding_up = abs(v0 + dv) > abs(v0)
         limit = (p.max_accel if speeding_up else p.max_decel) * dt
-        return v0 + float(np.clip(dv, -limit, limit))
+        return v0 + _clamp(dv, -limit, limit)
 
     # ------------------------------------------------------------------ collisions
 
@@ -307,22 +326,22 @@ class Vehicle:
         wcy = y + s * bcx_l + c * bcy_l
         seg = self._seg
         if seg.shape[0]:
-            sx0 = seg[:, 0] - x
-            sy0 = seg[:, 1] - y
-            sx1 = seg[:, 2] - x
-            sy1 = seg[:, 3] - y
+            lo, hi = self._seg_lo, self._seg_hi
             near = (
-                (np.minimum(seg[:, 0], seg[:, 2]) <= wcx + half_diag)
-                & (np.maximum(seg[:, 0], seg[:, 2]) >= wcx - half_diag)
-                & (np.minimum(seg[:, 1], seg[:, 3]) <= wcy + half_diag)
-                & (np.maximum(seg[:, 1], seg[:, 3]) >= wcy - half_diag)
+                (lo[:, 0] <= wcx + half_diag)
+                & (hi[:, 0] >= wcx - half_diag)
+                & (lo[:, 1] <= wcy + half_diag)
+                & (hi[:, 1] >= wcy - half_diag)
             )
             if near.any():
                 # Segments into the robot frame, then a Liang-Barsky clip against the box.
-                ax = c * sx0[near] + s * sy0[near]
-                ay = -s * sx0[near] + c * sy0[near]
-                bx = c * sx1[near] + s * sy1[near]
-                by = -s * sx1[near] + c * sy1[near]
+                sn = seg[near]
+                sx0, sy0 = sn[:, 0] - x, sn[:, 1] - y
+                sx1, sy1 = sn[:, 2] - x, sn[:, 3] - y
+                ax = c * sx0 + s * sy0
+                ay = -s * sx0 + c * sy0
+                bx = c * sx1 + s * sy1
+                by = -s * sx1 + c * sy1
                 if bool(np.any(_segments_hit_box(ax, ay, bx, by, self._box))):
                     return True
         if self._grid_points.shape[0] and self.world.grid is not None:
@@ -342,6 +361,11 @@ class Vehicle:
             if bool(np.any((lx - cx) ** 2 + (ly - cy) ** 2 <= radii**2)):
                 return True
         return False
+
+
+def _clamp(v: float, lo: float, hi: float) -> float:
+    # Scalars at the physics rate: np.clip's dispatch costs more than the step's arithmetic.
+    return min(max(float(v), lo), hi)
 
 
 def _segments_hit_box(

@@ -40,7 +40,6 @@ def main(argv: list[str] | None = None) -> int:
     import anyio
 
     from drivers.sim.car import SimCar
-    from drivers.sim.lidar_model import SimPacket
     from drivers.sim.vesc import SimVesc
     from firmware_host.logs import configure_logging
 
@@ -50,8 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     send_t: list[float] = []
     cmd_t: list[float] = []
 
-    def on_send(pkt: SimPacket, t: float) -> None:
-        send_ts.append(pkt.timestamp_us)
+    def on_send(timestamp_us: int, t: float) -> None:
+        send_ts.append(timestamp_us)
         send_t.append(t)
 
     def on_command(_vesc: SimVesc, now: float) -> None:

@@ -202,21 +202,6 @@ class LockstepSim:
 
     # ------------------------------------------------------------------ the loop
 
-    def predict_pose(self, t: float) -> tuple[float, float, float]:
-        """The car's pose at ``t`` (a few ms ahead), by arc extrapolation of its state."""
-        st = self.vehicle.state
-        dt = t - st.t
-        ds = st.speed * dt
-        dyaw = ds * math.tan(st.steering) / self.vehicle.params.wheelbase
-        if abs(dyaw) > 1e-9:
-            radius = ds / dyaw
-            x = st.x + radius * (math.sin(st.yaw + dyaw) - math.sin(st.yaw))
-            y = st.y - radius * (math.cos(st.yaw + dyaw) - math.cos(st.yaw))
-        else:
-            x = st.x + ds * math.cos(st.yaw)
-            y = st.y + ds * math.sin(st.yaw)
-        return (x, y, st.yaw + dyaw)
-
     def run(self) -> RunRecord:
         """Run until the goal, the timeout or the duration; write truth.csv and commands.csv."""
         sc = self.scenario
@@ -248,7 +233,9 @@ class LockstepSim:
                     a = lid.packet_time(first + k)
                     t_cast = 0.5 * (a + lid.nominal_send_time(first + k + PACKETS_PER_CAST - 1))
                     held = held.concat(
-                        lid.next_packets(PACKETS_PER_CAST, self.predict_pose(t_cast), t_cast)
+                        lid.next_packets(
+                            PACKETS_PER_CAST, self.vehicle.predicted_pose(t_cast), t_cast
+                        )
                     )
                 ready, self._held = held.split(t_end)
                 scans: deque[LaserScan] = deque()

@@ -207,9 +207,10 @@ async def test_vesc_silent(tmp_path: Path) -> None:
             assert r.log.first_moving_after(muted + stale_after) is not None
             r.core.mute = False
             await wait_for(lambda: vesc.telemetry_fresh(anyio.current_time(), stale_after))
-            # The poller logs the resumption when it wakes after the reply, a moment
-            # after the reader stored the telemetry.
-            await wait_for(lambda: bool(events(logs, "vesc.serial.replies_resumed")), 2.0)
+            # The poller logs the resumption when a reply comes within its timeout, and
+            # then clears its count of missed replies: wait for that (the limit only
+            # guards against a hang; a starved machine's replies may miss a few timeouts).
+            await wait_for(lambda: vesc.missed_replies == 0, 30.0, "a reply in time")
     assert len(events(logs, "vesc.serial.silent")) == 1
     assert len(events(logs, "vesc.serial.replies_resumed")) == 1
 

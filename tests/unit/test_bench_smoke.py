@@ -132,27 +132,31 @@ def test_sim_lidar_dual_return_packets_decode_as_dual() -> None:
 
     world = load_world("open_room")
     start = world.start
-    model = VLP16Model(world, pose=lambda _t: (start.x, start.y, start.yaw), seed=3)
+    pose = (start.x, start.y, start.yaw)
+    src = VLP16Model(world, pose=lambda _t: pose, seed=3).next_packets(4)
+    model = VLP16Model(world, pose=lambda _t: pose, seed=3)
     sender = SimLidarSender(model, return_mode="dual")
-    pkts = model.packets_until(0.01)
-    out = sender.split(pkts)
-    assert len(out) == 2 * len(pkts)
-    first, second = out[0], out[1]
-    assert second.timestamp_us - first.timestamp_us == round(0.5 * model.period * 1e6)
-    assert second.t_send > first.t_send
-    a = decode_packet(sender.encode(first))
-    b = decode_packet(sender.encode(second))
+    out = sender.datagrams(model.next_packets(4))
+    assert len(out) == 2 * len(src)
+    (t_a, ts_a, first), (t_b, ts_b, second) = out[0], out[1]
+    assert ts_b - ts_a == round(0.5 * model.period * 1e6)
+    assert t_b > t_a
+    assert all(b[0] <= a[0] for a, b in zip(out[1:], out[:-1], strict=True))
+    a = decode_packet(first)
+    b = decode_packet(second)
     assert a.return_mode == "dual" and b.return_mode == "dual"
-    src = pkts[0]
     # Each pair repeats one block of the single-return packet (both returns equal).
     d_a = a.distance.reshape(12, 32)
-    want = np.where(src.distance_m[:6] > 0, src.distance_m[:6], np.nan)
+    want = np.where(src.distance_m[0, :6] > 0, src.distance_m[0, :6], np.nan)
     assert np.allclose(d_a[0::2], want, atol=0.003, equal_nan=True)
     assert np.allclose(d_a[1::2], want, atol=0.003, equal_nan=True)
     d_b = b.distance.reshape(12, 32)
-    want_b = np.where(src.distance_m[6:] > 0, src.distance_m[6:], np.nan)
+    want_b = np.where(src.distance_m[0, 6:] > 0, src.distance_m[0, 6:], np.nan)
     assert np.allclose(d_b[0::2], want_b, atol=0.003, equal_nan=True)
-    single = SimLidarSender(model)
-    assert single.split(pkts) == pkts
+    single = SimLidarSender(VLP16Model(world, pose=lambda _t: pose, seed=3))
+    sent = single.datagrams(single.model.next_packets(4))
+    assert [decode_packet(d).packet_timestamp_us[0] for _, _, d in sent] == list(src.timestamp_us)
     with pytest.raises(ValueError):
         SimLidarSender(model, return_mode="both")
+    with pytest.raises(ValueError):
+        SimLidarSender(model, packets_per_cast=0)
