@@ -30,7 +30,7 @@ import os
 import socket
 import subprocess
 import sys
-from collections.abc import AsyncIterator, Callable, Sequence
+from collections.abc import AsyncIterator, Callable, Iterator, Sequence
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -192,14 +192,49 @@ class SimulatedCar(Protocol):
 #: The simulated car's scheduling: a low real-time priority (``SCHED_RR`` 2), else
 #: a nice value of -10, whichever this user may set (both need root or CAP_SYS_NICE; the
 #: real-time one also RLIMIT_RTPRIO). The car stands for hardware, whose sensor keeps
-#: its rate however busy the car's computer is, so it runs above the runtime (which
-#: ``racecar sim`` runs at the user's priority, and the tests at real-time priority 1,
-#: as its unit runs it on the car). A nice value is not enough on a machine that other
+#: its rate however busy the car's computer is, so it runs above the runtime
+#: (:data:`RUNTIME_RT_PRIORITY`). A nice value is not enough on a machine that other
 #: such work shares (other cars at -10): the car then falls seconds behind and the
 #: runtime (rightly) stops for its stale packets. The kernel's real-time throttling
 #: keeps a runaway car from taking a whole core.
 CAR_RT_PRIORITY = 2
 CAR_NICE = -10
+
+#: The runtime's scheduling beside the simulated car (``racecar sim``, ``racecar soak``,
+#: the HIL and fault tests): real time, below the simulated devices, as the unit runs it
+#: on the car (``systemd/racecar.service``: ``CPUSchedulingPolicy=fifo``). The run then
+#: shows the runtime as deployed, not how much CPU whatever else runs on the machine
+#: leaves it: at the user's priority, a loaded machine starves it past
+#: ``safety.stale_age`` and safety (rightly) stops the car for its late scans.
+RUNTIME_RT_PRIORITY = CAR_RT_PRIORITY - 1
+
+
+@contextlib.contextmanager
+def runs_as_deployed() -> Iterator[bool]:
+    """This thread (and the threads and processes it starts) at ``SCHED_RR``
+    :data:`RUNTIME_RT_PRIORITY` for the block, where this user may set it (root,
+    CAP_SYS_NICE or RLIMIT_RTPRIO); elsewhere the block runs as before. Yields whether
+    the real-time priority was set."""
+    if not hasattr(os, "sched_setscheduler"):
+        yield False
+        return
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(RUNTIME_RT_PRIORITY))
+    except OSError:
+        yield False
+        return
+    try:
+        yield True
+    finally:
+        os.sched_setscheduler(0, policy, param)
+
+
+def priority_text(real_time: bool) -> str:
+    """What :func:`runs_as_deployed` got, for a run's banner."""
+    if real_time:
+        return f"SCHED_RR {RUNTIME_RT_PRIORITY}, below the simulated car (as its unit runs it)"
+    return "the user's priority (real time refused: a loaded machine may starve it)"
 
 
 def raise_car_priority(pid: int) -> str:

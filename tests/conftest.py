@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import structlog
 
-from tests.hil.runtime_rig import runs_as_deployed
+from firmware_host.sim_session import runs_as_deployed
 
 REPO = Path(__file__).resolve().parents[1]
 TEST_DATA = REPO / "tests" / "data"

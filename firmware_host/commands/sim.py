@@ -24,7 +24,14 @@ from typing import Any, TextIO
 
 from firmware_host.commands.run import OutputError, RunOutputs, add_output_arguments, open_outputs
 from firmware_host.config import Config, default_sim_config, load_config
-from firmware_host.sim_session import CarProcess, free_udp_port, sim_config, simcar_command
+from firmware_host.sim_session import (
+    CarProcess,
+    free_udp_port,
+    priority_text,
+    runs_as_deployed,
+    sim_config,
+    simcar_command,
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -142,7 +149,9 @@ def run(args: argparse.Namespace) -> int:
             print(f"  live view: {outputs.view.url} (layout docs/foxglove/racecar-layout.json)")
         runtime: Any = None
         try:
-            code, runtime = anyio.run(_run_sim, args, outputs.cfg, car, outputs)
+            with runs_as_deployed() as real_time:
+                print(f"  runtime: {priority_text(real_time)}")
+                code, runtime = anyio.run(_run_sim, args, outputs.cfg, car, outputs)
         finally:
             outputs.close()
     if runtime is not None:

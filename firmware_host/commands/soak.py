@@ -153,7 +153,12 @@ def run(args: argparse.Namespace) -> int:
     import anyio
 
     from firmware_host.logs import logging_to
-    from firmware_host.sim_session import CarProcess, simcar_command
+    from firmware_host.sim_session import (
+        CarProcess,
+        priority_text,
+        runs_as_deployed,
+        simcar_command,
+    )
 
     print(
         f"racecar soak: {args.minutes:g} min on {args.world} at the full packet rate; "
@@ -172,7 +177,8 @@ def run(args: argparse.Namespace) -> int:
         ),
         out / "simcar.jsonl",
     )
-    with logging_to(out / "runtime.jsonl", args.log_level or "info"):
+    with logging_to(out / "runtime.jsonl", args.log_level or "info"), runs_as_deployed() as rt:
+        print(f"  runtime: {priority_text(rt)}")
         result = anyio.run(_soak, cfg, car, duration, warmup, interval)
     result.collisions, result.distance_m = _truth_figures(out)
     (out / "soak.json").write_text(json.dumps(_jsonable(asdict(result)), indent=2))

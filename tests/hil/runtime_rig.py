@@ -20,8 +20,8 @@ import os
 import socket
 import subprocess
 import sys
-from collections.abc import AsyncIterator, Iterator
-from contextlib import asynccontextmanager, contextmanager
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -35,7 +35,6 @@ from drivers.sim.vesc import SimVesc, SimVescPty
 from firmware_host.config import Config, default_sim_config, replace
 from firmware_host.control_stack import conversion
 from firmware_host.sim_session import (
-    CAR_RT_PRIORITY,
     free_udp_port,
     raise_car_priority,
     sim_config,
@@ -50,7 +49,6 @@ __all__ = [
     "Rig",
     "percentile_ms",
     "rig_config",
-    "runs_as_deployed",
     "wait_for",
 ]
 
@@ -287,32 +285,3 @@ def percentile_ms(values: list[float], q: float) -> float:
         return math.nan
     v = sorted(values)
     return 1e3 * v[min(len(v) - 1, round(q / 100 * (len(v) - 1)))]
-
-
-#: The runtime's scheduling in a HIL or fault test: real time, below the simulated
-#: devices (``CAR_RT_PRIORITY``), as the unit runs it on the car (``systemd/racecar.service``:
-#: ``CPUSchedulingPolicy=fifo``). The test then judges the runtime as deployed, not by
-#: how much CPU whatever else runs on the machine leaves it: at the user's priority, a
-#: loaded machine starves it past ``safety.stale_age`` and safety (rightly) stops the car,
-#: whatever the test was about.
-RUNTIME_RT_PRIORITY = CAR_RT_PRIORITY - 1
-
-
-@contextmanager
-def runs_as_deployed() -> Iterator[None]:
-    """This thread (a test's event loop; and the threads and processes it starts) at
-    ``SCHED_RR`` ``RUNTIME_RT_PRIORITY`` for the block, where this user may set it (root,
-    CAP_SYS_NICE or RLIMIT_RTPRIO); elsewhere the block runs as before."""
-    if not hasattr(os, "sched_setscheduler"):
-        yield
-        return
-    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
-    try:
-        os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(RUNTIME_RT_PRIORITY))
-    except OSError:
-        yield
-        return
-    try:
-        yield
-    finally:
-        os.sched_setscheduler(0, policy, param)

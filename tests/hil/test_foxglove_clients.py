@@ -27,7 +27,7 @@ from typing import Any
 
 import pytest
 
-from tests.hil.runtime_rig import runs_as_deployed
+from firmware_host.sim_session import runs_as_deployed
 
 pytestmark = pytest.mark.hil
 

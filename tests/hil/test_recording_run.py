@@ -66,12 +66,12 @@ from firmware_host.recording.replay import (
 from firmware_host.sim_session import (
     CarProcess,
     free_udp_port,
+    runs_as_deployed,
     sim_config,
     simcar_command,
     simulated_car_session,
     wait_for,
 )
-from tests.hil.runtime_rig import runs_as_deployed
 
 if sys.version_info >= (3, 11):
     import tomllib
