@@ -362,25 +362,21 @@ def run(args: argparse.Namespace) -> int:
         import psutil  # noqa: F401
 
         for mode in ("single", "dual"):
-            say(f"cpu: racecar run against racecar simcar, {mode} return ...")
-            r = process.run_cpu(mode, workdir, plan.cpu_warmup_s, plan.cpu_window_s)
-            cpu[mode] = r.cpu_percent
-            rates[mode] = r.packets_per_s
-            if r.rss_peak_mb is not None:
-                rss.append(r.rss_peak_mb)
-            if r.error:
-                failed = True
-                cpu_why.append(f"{mode}: {r.error}")
-            if pin is not None:
-                # Right after the unpinned window: both see about the same machine.
-                say(f"cpu: the same, runtime pinned to CPU {pin} ...")
-                rp = process.run_cpu(mode, workdir, plan.cpu_warmup_s, plan.cpu_window_s, pin)
-                cpu_pinned[mode] = rp.cpu_percent
-                if rp.rss_peak_mb is not None:
-                    rss.append(rp.rss_peak_mb)
-                if rp.error:
+            # Pinned right after unpinned: both see about the same machine.
+            for cpu_pin in (None, pin) if pin is not None else (None,):
+                where = "" if cpu_pin is None else f", runtime pinned to CPU {cpu_pin}"
+                say(f"cpu: racecar run against racecar simcar, {mode} return{where} ...")
+                r = process.run_cpu(mode, workdir, plan.cpu_warmup_s, plan.cpu_window_s, cpu_pin)
+                if cpu_pin is None:
+                    cpu[mode] = r.cpu_percent
+                    rates[mode] = r.packets_per_s
+                else:
+                    cpu_pinned[mode] = r.cpu_percent
+                if r.rss_peak_mb is not None:
+                    rss.append(r.rss_peak_mb)
+                if r.error:
                     failed = True
-                    cpu_why.append(f"{mode}, pinned: {rp.error}")
+                    cpu_why.append(f"{mode}{where}: {r.error}")
         doc.notes.append(
             f"cpu: {plan.cpu_window_s:g} s windows after {plan.cpu_warmup_s:g} s of warm-up"
         )
