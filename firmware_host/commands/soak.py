@@ -10,10 +10,12 @@ does; the runtime runs here. Every interval (one minute, or less for a short
 soak) it prints the runtime process's RSS, the scan -> VESC latency p50/p99 of
 that interval, the output loop's overruns and the drop counters. At the end
 it reports the RSS growth measured after the warm-up (the goal is < 5 MB),
-the worst interval p99 and the totals, and writes them to ``soak.json``.
+the worst interval p99, the totals and, from the ground truth, the distance, the
+contacts and the share of the time the car moved, and writes them to ``soak.json``.
 
-Exit code: 0 when the run completed and the RSS growth met the goal, 1 when it
-did not (or the run failed), 2 on a bad config.
+Exit code: 0 when the run completed, the RSS growth met the goal and the car drove
+the whole time (moving at least 95 % of the time after it first moved, no contact),
+1 when not (or the run failed), 2 on a bad config.
 """
 
 from __future__ import annotations
@@ -34,6 +36,10 @@ if TYPE_CHECKING:
 
 #: The RSS growth goal of the issue, after warm-up.
 RSS_GOAL_MB = 5.0
+#: The car must keep driving: the share of the time after it first moved that its true
+#: speed is above MOVING_SPEED (m/s). A car parked for good by safety fails the soak.
+MOVING_GOAL = 0.95
+MOVING_SPEED = 0.05
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -116,11 +122,26 @@ class SoakResult:
     exit_code: int
     collisions: int | None = None
     distance_m: float | None = None
+    moving_fraction: float | None = None
+
+    @property
+    def drove(self) -> bool:
+        """The car drove the whole time: moving at least ``MOVING_GOAL`` of the time after
+        it first moved, with no contact (ground truth)."""
+        return (
+            self.moving_fraction is not None
+            and self.moving_fraction >= MOVING_GOAL
+            and self.collisions == 0
+        )
 
     @property
     def passed(self) -> bool:
-        """The run completed (exit 0) and the RSS growth met the goal."""
-        return self.exit_code == 0 and self.rss_growth_mb < self.rss_goal_mb
+        """The run completed (exit 0), the RSS growth met the goal and the car drove."""
+        return self.exit_code == 0 and self.rss_growth_mb < self.rss_goal_mb and self.drove
+
+
+def _percent(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:.1%}"
 
 
 def _mb(n: int) -> float:
@@ -180,7 +201,7 @@ def run(args: argparse.Namespace) -> int:
     with logging_to(out / "runtime.jsonl", args.log_level or "info"), runs_as_deployed() as rt:
         print(f"  runtime: {priority_text(rt)}")
         result = anyio.run(_soak, cfg, car, duration, warmup, interval)
-    result.collisions, result.distance_m = _truth_figures(out)
+    result.collisions, result.distance_m, result.moving_fraction = _truth_figures(out)
     (out / "soak.json").write_text(json.dumps(_jsonable(asdict(result)), indent=2))
     _print_summary(result, out)
     return 0 if result.passed else 1
@@ -196,18 +217,23 @@ def _jsonable(x: Any) -> Any:
     return x
 
 
-def _truth_figures(out: Path) -> tuple[int | None, float | None]:
-    """Collisions and the distance driven, from the simulator's ground truth."""
+def _truth_figures(out: Path) -> tuple[int | None, float | None, float | None]:
+    """Collisions, the distance driven and the share of the time moving after the car
+    first moved (speed > ``MOVING_SPEED``), from the simulator's ground truth."""
     truth = out / "truth.csv"
     if not truth.exists():
-        return None, None
+        return None, None, None
     import numpy as np
 
     from firmware_host.metrics import count_collisions, read_truth
 
     tr = read_truth(truth)
     path = float(np.hypot(np.diff(tr.x), np.diff(tr.y)).sum()) if len(tr) > 1 else 0.0
-    return int(count_collisions(tr.collided)), round(path, 1)
+    moving = tr.speed > MOVING_SPEED
+    # A car that never moved drove 0 % of the time.
+    after = moving[int(np.argmax(moving)) :] if moving.any() else moving
+    share = round(float(after.mean()), 4) if after.size else 0.0
+    return int(count_collisions(tr.collided)), round(path, 1), share
 
 
 async def _soak(
@@ -320,6 +346,8 @@ def _print_summary(r: SoakResult, out: Path) -> None:
     print("  drops: " + ", ".join(f"{k}={v}" for k, v in r.drops.items()))
     print(
         f"  driven: {r.distance_m if r.distance_m is not None else 'n/a'} m, collisions: "
-        f"{r.collisions if r.collisions is not None else 'n/a'} (ground truth); exit {r.exit_code}"
+        f"{r.collisions if r.collisions is not None else 'n/a'}, moving "
+        f"{_percent(r.moving_fraction)} of the time after it first moved (goal >= "
+        f"{MOVING_GOAL:.0%}: {'met' if r.drove else 'MISSED'}; ground truth); exit {r.exit_code}"
     )
     print(f"  results: {out / 'soak.json'}")
