@@ -11,7 +11,21 @@ steers along the arc through it (Coulter's pure pursuit):
 
     kappa = 2 * y_goal / L^2,     delta = atan(wheelbase * kappa),     |delta| <= max_steering
     L     = clamp(lookahead_time * v, lookahead_min, lookahead_max)    (v: the commanded speed)
-    L    >= |e| / sin(approach_deg)     (e: the error to the wall beside; approach <= 30 deg)
+    L    >= |e| / sin(theta)            (e: the error to the wall beside the car)
+
+``theta`` is the steepest approach the car can still level out of before the set line
+(``approach_angle``): turning from ``theta`` to parallel at the tightest radius it may drive,
+``R(v) = max(wheelbase / tan(max_steering), v^2 / lateral_accel)``, after driving on for the
+loop's delay ``tau`` (the scan period plus ``data_age``), it must end ``approach_margin``
+short of the line:
+
+    R(v) (1 - cos theta) + v tau sin theta <= |e| - approach_margin
+
+capped at ``approach_max_deg`` and never below ``approach_deg`` (near the line, where no
+angle fits, the small-error behaviour: a circle at least ``2 |e|`` long). The steeper angle
+needs a line to approach: the wall beside must go on ahead (within 0.15 m of its line) to
+where that approach meets the set line, ``|e| / tan(theta)`` ahead; round an outside corner,
+where the wall ends, the floor holds.
 
 Why this is stable at every speed (docs/control.md has the model and the margins): on a
 straight wall, with ``y`` the offset from the offset line and ``psi`` the heading to the
@@ -76,6 +90,7 @@ from control.messages import Drive, LaserScan
 from control.road import (
     Boundary,
     RoadParams,
+    Route,
     arc_curvature,
     boundary,
     free_arc,
@@ -130,7 +145,12 @@ class FollowerParams:
     side_window: float = 1.5  # m; boundary points from this far behind abeam ...
     side_ahead: float = 0.5  # m; ... to this far ahead make ``line``
     reaction_time: float = 0.3  # s; scan period plus the drive's speed lag
-    approach_deg: float = 30.0  # the steepest angle the goal makes the car approach a wall
+    # The approach to the set line (``approach_angle``): never steeper than the car can
+    # level out of before it, never below ``approach_deg``, never above ``approach_max_deg``.
+    approach_deg: float = 30.0
+    approach_max_deg: float = 60.0
+    approach_margin: float = 0.1  # m; the level-out ends this far short of the set line
+    data_age: float = 0.035  # s; scan end to the follower (the bench's 25-35 ms)
     parallax_deg: float = 30.0  # extra sector asked of the assembler (``sector``)
 
     def __post_init__(self) -> None:
@@ -176,6 +196,31 @@ def scheduled_speed(steering: float, p: FollowerParams) -> float:
 def lookahead(speed: float, p: FollowerParams) -> float:
     """The pursuit look-ahead radius (m) at ``speed``: ``lookahead_time * v``, clamped."""
     return min(max(p.lookahead_time * max(speed, 0.0), p.lookahead_min), p.lookahead_max)
+
+
+def approach_angle(error: float, speed: float, delay: float, p: FollowerParams) -> float:
+    """The steepest approach (rad) to the set line from ``error`` m off it at ``speed``.
+
+    The largest ``theta`` with ``R (1 - cos theta) + v delay sin theta <= |error| -
+    approach_margin`` (``R`` the tightest radius at ``v``: the steering limit's or the
+    lateral acceleration's), clamped to ``[approach_deg, approach_max_deg]`` (module doc).
+    """
+    lo = math.radians(p.approach_deg)
+    hi = max(math.radians(p.approach_max_deg), lo)
+    room = abs(error) - p.approach_margin
+    if room <= 0.0:
+        return lo
+    v = max(speed, 0.0)
+    steer = math.tan(min(max(p.max_steering, 1e-6), 1.5))
+    radius = max(p.wheelbase / steer, v * v / p.lateral_accel)
+    run = v * max(delay, 0.0)
+    # R (1 - cos t) + run sin t = room  <=>  hyp sin(t - phi) = room - R, phi = atan2(R, run):
+    # the left side grows with t up to t = phi + pi/2, past any cap used here.
+    hyp = math.hypot(radius, run)
+    if hyp <= 1e-9:
+        return hi
+    theta = math.atan2(radius, run) + math.asin(min(max((room - radius) / hyp, -1.0), 1.0))
+    return min(max(theta, lo), hi)
 
 
 def curve_speed(kappa: float, p: FollowerParams) -> float:
@@ -252,6 +297,7 @@ class WallFollower:
         self.integral = 0.0
         self.last_drive: Drive | None = None
         self._last_stamp: float | None = None
+        self._scan_stamp: float | None = None  # the last scan's, for the loop's period
         self.estimates = 0
         self.no_estimate = 0
         self.saturated = 0
@@ -282,6 +328,7 @@ class WallFollower:
         self.error_rate = 0.0
         self.integral = 0.0
         self._last_stamp = None
+        self._scan_stamp = None
         self.last_drive = None
 
     def update(self, scan: LaserScan) -> Drive | None:
@@ -304,6 +351,28 @@ class WallFollower:
             b.x[beside], b.y[beside], self.fit_params, rng=self._rng, side=self._side, stamp=stamp
         )
 
+    def _route(self, stamp: float) -> Route | None:
+        """The wall followed a scan ago (``line``) moved into this scan's frame by the
+        car's travel since on the last command's arc; ``None`` without a recent one."""
+        last, drive = self.line, self.last_drive
+        if last is None or drive is None:
+            return None
+        dt = stamp - last.stamp
+        if not 0.0 <= dt <= self.params.max_gap:
+            return None
+        d = max(drive.speed, 0.0) * dt
+        k = math.tan(drive.steering) / self.params.wheelbase
+        yaw = d * k
+        if abs(yaw) <= 1e-9:
+            dx, dy = d, 0.0
+        else:
+            dx, dy = math.sin(yaw) / k, (1.0 - math.cos(yaw)) / k
+        # A point p of the old frame is R(yaw) q + (dx, dy) in the new one's terms q.
+        c, s = math.cos(yaw), math.sin(yaw)
+        nx = c * last.nx + s * last.ny
+        ny = -s * last.nx + c * last.ny
+        return nx, ny, last.distance - (last.nx * dx + last.ny * dy)
+
     def _arc_clear(self, b: Boundary, target: tuple[float, float]) -> bool:
         """Whether the arc from the car to ``target`` keeps ``clearance`` from every return."""
         kappa = arc_curvature(*target)
@@ -314,7 +383,10 @@ class WallFollower:
 
     def _pursue(self, scan: LaserScan) -> Drive | None:
         p = self.params
-        b = boundary(scan, self.filter.lo, self.filter.hi, self.road, self.filter.params)
+        # The wall followed a scan ago stays the followed wall while it is beside the car
+        # (``road.followed_pieces``): the route, once chosen, is not chosen again per scan.
+        route = self._route(scan.stamp)
+        b = boundary(scan, self.filter.lo, self.filter.hi, self.road, self.filter.params, route)
         self.points = b
         self.bridged += b.bridged
         if b.ax.size < max(p.min_points, 2):
@@ -335,15 +407,28 @@ class WallFollower:
             reach = p.side_ahead + 1.0
         v_ref = self.last_drive.speed if self.last_drive is not None else p.speed
         la = lookahead(max(v_ref, min(p.min_speed, p.speed)), p)
+        # The loop's delay: the scan period (measured between scans; the slowest normal
+        # scan, 10 Hz, before there are two) plus the data's age.
+        prev, self._scan_stamp = self._scan_stamp, scan.stamp
+        period = 0.1 if prev is None else min(max(scan.stamp - prev, 0.0), p.max_gap)
         # Far off the line, a goal on a circle of radius L would be nearly abeam: the car
-        # would head at the wall. No circle shorter than ``|e| / sin(approach_deg)`` is
-        # asked (pure pursuit's large-error fix; the gains only fall): a shorter one need
-        # not reach the path at all, and its first free point, abeam, is full lock toward
-        # the wall.
+        # would head at the wall. No circle shorter than ``|e| / sin(theta)`` is asked, with
+        # ``theta`` the steepest approach the car can level out of (``approach_angle``;
+        # pure pursuit's large-error fix, the gains only fall): a shorter one need not
+        # reach the path at all, and its first free point, abeam, is full lock toward it.
         shortest = 0.5
         if line is not None:
-            slope = math.sin(math.radians(p.approach_deg))
-            shortest = max(shortest, abs(line.error(p.distance)) / slope)
+            err = line.error(p.distance)
+            theta = approach_angle(err, v_ref, period + p.data_age, p)
+            # A steeper approach needs the line to approach: the wall beside must go on
+            # ahead to where that approach meets the set line (not round an outside
+            # corner, where the wall ends and the error is not an offset from it).
+            meet = abs(err) / math.tan(theta)
+            on = np.abs(line.nx * b.x + line.ny * b.y - line.distance) <= 0.15
+            ahead = b.x[on & (b.x > p.side_ahead)]
+            if ahead.size == 0 or float(ahead.max()) < meet:
+                theta = math.radians(p.approach_deg)
+            shortest = max(shortest, abs(err) / math.sin(theta))
         la = max(la, shortest)
         beside = None
         last = self.line

@@ -27,7 +27,8 @@ lie along them), less:
   the followed one (an inside corner) is, however far across it runs;
 - the points beyond ``view_range`` (the farthest radius asked about, plus ``distance``,
   is all the goal can be near);
-- past the wall beside the car, what is seen beyond its end (``followed_pieces``): after
+- past the wall beside the car (the one followed a scan ago while it is still beside: the
+  route chosen is kept), what is seen beyond its end (``followed_pieces``): after
   a step deeper than ``bridge_depth``, or where the wall leaves the view, the chain is the
   far wall of the way on (round a corner, across a T-junction), which only counts for
   ``clearance``.
@@ -85,6 +86,7 @@ class RoadParams:
     object_size: float = 0.6  # m; a free-standing piece up to this wide is an obstacle
     beside_back: float = 1.5  # m; the wall beside the car: points from this far behind ...
     beside_ahead: float = 0.5  # m; ... to this far ahead of the rear axle
+    route_tolerance: float = 0.3  # m; a piece this near the wall followed a scan ago is it
 
     @property
     def sigma(self) -> float:
@@ -304,11 +306,20 @@ def _bridge(
     )
 
 
-def followed_pieces(x: FloatArray, y: FloatArray, cut: BoolArray, p: RoadParams) -> BoolArray:
+Route = tuple[float, float, float]
+"""The wall followed a scan ago, moved into this scan's frame: ``nx x + ny y = c``."""
+
+
+def followed_pieces(
+    x: FloatArray, y: FloatArray, cut: BoolArray, p: RoadParams, route: Route | None = None
+) -> BoolArray:
     """The points of the (bridged) chain that belong to the followed wall.
 
     The wall beside the car is the piece (between steps) holding most of the points from
-    ``beside_back`` behind to ``beside_ahead`` ahead of the car on the followed side. The
+    ``beside_back`` behind to ``beside_ahead`` ahead of the car on the followed side; with
+    ``route`` (the wall followed a scan ago), the piece holding most of those points within
+    ``route_tolerance`` of it, while one holds any: the route chosen stays chosen (between
+    two walls equally near, the one already followed) until that wall leaves the window. The
     pieces before it (behind) stay. After it the chain stays followed across a step to a
     wall set back by at most ``bridge_depth`` from the jamb's line (or jutting toward the
     car), and ends at the first step deeper than that, or where the wall left the view:
@@ -326,6 +337,12 @@ def followed_pieces(x: FloatArray, y: FloatArray, cut: BoolArray, p: RoadParams)
     if counts.size == 0 or int(counts.max()) < 3:
         return keep
     beside = int(np.argmax(counts))
+    if route is not None:
+        nx, ny, c = route
+        held = window & (np.abs(nx * x + ny * y - c) <= p.route_tolerance)
+        still = np.bincount(piece[held], minlength=counts.size)
+        if int(still.max()) >= 3:
+            beside = int(np.argmax(still))
     for i in (int(k) for k in np.flatnonzero(cut[:-1])):
         if piece[i] < beside:
             continue
@@ -346,8 +363,16 @@ def followed_pieces(x: FloatArray, y: FloatArray, cut: BoolArray, p: RoadParams)
     return keep
 
 
-def boundary(scan: LaserScan, lo: float, hi: float, p: RoadParams, fp: FilterParams) -> Boundary:
-    """The followed boundary and the sector's returns of ``scan`` (module doc)."""
+def boundary(
+    scan: LaserScan,
+    lo: float,
+    hi: float,
+    p: RoadParams,
+    fp: FilterParams,
+    route: Route | None = None,
+) -> Boundary:
+    """The followed boundary and the sector's returns of ``scan`` (module doc); ``route``:
+    the wall followed a scan ago, in this scan's frame (``followed_pieces``)."""
     pts = extract_points(scan, lo, hi, fp)
     sigma = p.sigma
     # Sweep order: from behind the followed side toward the front and the other side.
@@ -366,7 +391,7 @@ def boundary(scan: LaserScan, lo: float, hi: float, p: RoadParams, fp: FilterPar
     near = near[solid[near]]
     near = near[followed_side(x[near], y[near], r[near], th[near], p)]
     bx, by, cut, bridged = _bridge(x[near], y[near], r[near], th[near], p)
-    wall = followed_pieces(bx, by, cut, p)
+    wall = followed_pieces(bx, by, cut, p, route)
     bx, by = bx[wall], by[wall]
     # Distances only need the points a few cm apart (the bins are 4 mm apart at 1 m).
     bx, by = _thin(bx, by, p.spacing)
@@ -578,6 +603,7 @@ def arc_curvature(gx: float, gy: float) -> float:
 __all__ = [
     "Boundary",
     "RoadParams",
+    "Route",
     "arc_curvature",
     "boundary",
     "close_holes",

@@ -338,6 +338,23 @@ def fill_holes(scan: LaserScan, previous: LaserScan | None, speed: float) -> Las
     return dataclasses.replace(scan, ranges=ranges, covered=covered | fill)
 
 
+def _filled_points(raw: LaserScan, scan: LaserScan, angles: FloatArray) -> BoolArray:
+    """Which points (at bearings ``angles`` of ``scan``) ``fill_holes`` held from the scan
+    before ``raw``: covered in ``scan`` but not in ``raw``."""
+    out: BoolArray = np.zeros(angles.shape, dtype=bool)
+    if raw.covered is None or scan.covered is None or scan.covered is raw.covered:
+        return out
+    n = scan.ranges.size
+    inc = float(scan.angle_increment)
+    if n == 0 or inc == 0.0:
+        return out
+    held: BoolArray = np.asarray(scan.covered, dtype=bool) & ~np.asarray(raw.covered, dtype=bool)
+    turn = 2.0 * math.pi * math.copysign(1.0, inc)
+    idx = np.rint(np.mod(angles - scan.angle_min, turn) / inc).astype(np.int64) % n
+    out[:] = held[idx]
+    return out
+
+
 def uncovered_rays(
     scan: LaserScan, lo: float, hi: float, reach: float, step: float
 ) -> tuple[FloatArray, FloatArray]:
@@ -415,22 +432,62 @@ OBJECT_GAP = 0.15  # m between neighbouring returns of one object
 OBJECT_GAP_RATE = 0.05  # and this much of their range more
 
 
-def compact_objects(x: FloatArray, y: FloatArray) -> BoolArray:
+COLLINEAR_TOLERANCE = 0.05  # m off the line through an object, plus COLLINEAR_RATE of range
+COLLINEAR_RATE = 0.01
+COLLINEAR_POINTS = 5  # neighbours each side that must lie on it for it to be wall
+
+
+def _on_wall_line(
+    x: FloatArray, y: FloatArray, r: FloatArray, a: int, e: int, measured: BoolArray
+) -> bool:
+    """Whether the object ``[a, e]`` (inclusive) is a piece of a straight wall: its points
+    lie on one line, and so do the measured neighbours either side of it (a gap cut the
+    wall there; a person or a post stands off the wall behind it)."""
+    if e - a < 2:
+        return False
+    px, py = x[a : e + 1], y[a : e + 1]
+    cx, cy = float(px.mean()), float(py.mean())
+    _, sv, vt = np.linalg.svd(np.column_stack((px - cx, py - cy)), full_matrices=False)
+    nx, ny = float(vt[1, 0]), float(vt[1, 1])
+    if sv[-1] / math.sqrt(px.size) > 0.5 * COLLINEAR_TOLERANCE:
+        return False  # not straight: a body, a post
+    n = x.size
+    idx = np.concatenate(
+        (
+            np.arange(max(a - COLLINEAR_POINTS, 0), a),
+            np.arange(e + 1, min(e + 1 + COLLINEAR_POINTS, n)),
+        )
+    )
+    idx = idx[measured[idx]]
+    if idx.size < 2:
+        return False
+    off = np.abs(nx * (x[idx] - cx) + ny * (y[idx] - cy))
+    return bool(np.all(off <= COLLINEAR_TOLERANCE + COLLINEAR_RATE * r[idx]))
+
+
+def compact_objects(x: FloatArray, y: FloatArray, filled: BoolArray | None = None) -> BoolArray:
     """Points of free-standing objects the size of a person (``PERSON_SIZE`` to
     ``COMPACT_SIZE`` across).
 
     Objects are runs of neighbouring points (in scan order) less than ``OBJECT_GAP`` plus
     ``OBJECT_GAP_RATE`` of their range apart (returns along a wall seen at a glancing
     angle spread with range). An object stands free when the points either side of it
-    are farther by ``OBJECT_GAP`` (or there are none): a piece of wall does not.
+    are farther by ``OBJECT_GAP`` (or there are none): a piece of wall does not, nor does a
+    straight piece on one line with its neighbours (``_on_wall_line``: a wall a gap cut).
+    ``filled``: points held from an earlier scan (``fill_holes``); they are still
+    obstacles, but no evidence of an object: none is part of one, and an object next to
+    them is not known to stand free (where they are, the wall may go on).
     """
     n = x.size
     out: BoolArray = np.zeros(n, dtype=bool)
     if n == 0:
         return out
+    held = np.zeros(n, dtype=bool) if filled is None else np.asarray(filled, dtype=bool)
     r = np.hypot(x, y)
     step = np.hypot(np.diff(x), np.diff(y))
     cut = step > OBJECT_GAP + OBJECT_GAP_RATE * np.minimum(r[1:], r[:-1])
+    # A filled point never joins a measured one into an object.
+    cut |= held[1:] != held[:-1]
     label = np.concatenate(([0], np.cumsum(cut)))
     k = int(label[-1]) + 1
     lo_x, hi_x = np.full(k, np.inf), np.full(k, -np.inf)
@@ -446,7 +503,13 @@ def compact_objects(x: FloatArray, y: FloatArray) -> BoolArray:
     before = np.where(first > 0, r[np.maximum(first - 1, 0)], np.inf)
     after = np.where(last < n - 1, r[np.minimum(last + 1, n - 1)], np.inf)
     free = (before > r[first] + OBJECT_GAP) & (after > r[last] + OBJECT_GAP)
+    # Next to held points the object's side is unknown: not free-standing on that evidence.
+    free &= ~held[first] & ~held[np.maximum(first - 1, 0)] & ~held[np.minimum(last + 1, n - 1)]
     keep: BoolArray = small & free
+    measured = ~held
+    for j in np.flatnonzero(keep):
+        if _on_wall_line(x, y, r, int(first[j]), int(last[j]), measured):
+            keep[j] = False
     return keep[label]
 
 
@@ -617,9 +680,11 @@ class SafetyController:
         steer_now = steering if steering_now is None else steering_now
 
         lo, hi = self.cone
+        raw = scan
         scan, self._last_scan = fill_holes(scan, self._last_scan, v), scan
         pts = extract_points(scan, lo, hi, self._filter)
         x, y, r, a = pts.x, pts.y, pts.ranges, pts.angles
+        filled = _filled_points(raw, scan, a)
         d_stop = stop_distance(v, p)
         horizon = min(max(cap_distance(max(plan, p.creep_speed), p), d_stop), p.max_horizon)
         v_path = max(v, p.creep_speed)
@@ -635,7 +700,7 @@ class SafetyController:
 
         # Things that move: points near where something moved are judged on a footprint
         # widened by moving_margin (module doc).
-        compact = compact_objects(x, y)
+        compact = compact_objects(x, y, filled)
         moved = self._track_motion(x, y, compact, v, steer_now, stamp, abs(scan.angle_increment))
         ux, uy = uncovered_rays(
             scan, lo, hi, float(cap_path.s[-1]) + bumper_x(p) + 1.0, p.path_step

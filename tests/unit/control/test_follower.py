@@ -9,8 +9,16 @@ import math
 import numpy as np
 import pytest
 
-from control.follower import FollowerParams, WallFollower, lookahead, scheduled_speed, sector_angles
+from control.follower import (
+    FollowerParams,
+    WallFollower,
+    approach_angle,
+    lookahead,
+    scheduled_speed,
+    sector_angles,
+)
 from control.messages import Drive
+from control.road import RoadParams, followed_pieces
 from control.scan_filter import side_sector_angles
 from control.wall_fit import WallLine
 
@@ -349,3 +357,40 @@ def test_pursuit_does_not_follow_the_far_wall_round_a_narrow_corner(side: str, s
     assert f.plan is not None
     assert f.plan.lookahead == pytest.approx(lookahead(1.0, f.params))
     assert d.steering * s > 0.1
+
+
+def test_the_approach_angle_is_what_the_car_can_level_out_of() -> None:
+    p = FollowerParams()
+    lo, hi = math.radians(p.approach_deg), math.radians(p.approach_max_deg)
+    # Near the line no angle fits: the small-error floor. Far off at walking pace: the cap.
+    assert approach_angle(0.05, 1.0, 0.13, p) == pytest.approx(lo)
+    assert approach_angle(3.0, 0.5, 0.13, p) == pytest.approx(hi)
+    # In between the level-out (radius R(v), after v tau of delay) just fits the room.
+    v, tau, e = 2.0, 0.135, 1.0
+    t = approach_angle(e, v, tau, p)
+    assert lo < t < hi
+    radius = max(p.wheelbase / math.tan(p.max_steering), v * v / p.lateral_accel)
+    used = radius * (1.0 - math.cos(t)) + v * tau * math.sin(t)
+    assert used == pytest.approx(e - p.approach_margin, abs=1e-9)
+    # Steeper the farther off, shallower the faster and the longer the delay; either sign.
+    assert approach_angle(1.2, v, tau, p) > t > approach_angle(1.0, 2.5, tau, p)
+    assert approach_angle(e, v, 0.3, p) < t
+    assert approach_angle(-e, v, tau, p) == t
+
+
+def test_the_wall_followed_a_scan_ago_stays_followed() -> None:
+    # Left side: a short wall beside (9 points, 1 m away) and, 0.6 m deeper, a longer one
+    # (24 points, ending ahead of the window). The longer holds more of the window: it is
+    # the wall beside, and the short one behind it stays followed too.
+    xs = np.concatenate([np.linspace(-1.5, -0.7, 9), np.linspace(-0.6, 0.5, 24)])
+    ys = np.concatenate([np.full(9, 1.0), np.full(24, 1.6)])
+    cut = np.zeros(xs.size, dtype=bool)
+    cut[8] = True
+    p = RoadParams(side="left", distance=0.5)
+    assert followed_pieces(xs, ys, cut, p).all()
+    # Followed a scan ago, the short wall stays the wall beside; past its end the chain
+    # steps deeper than bridge_depth, so the longer one is the way on, not followed.
+    keep = followed_pieces(xs, ys, cut, p, route=(0.0, 1.0, 1.0))
+    assert keep[:9].all() and not keep[9:].any()
+    # A route no piece is near any more (the wall left the window): chosen afresh.
+    assert followed_pieces(xs, ys, cut, p, route=(0.0, 1.0, 3.0)).all()
