@@ -50,7 +50,10 @@ stays in STOP with reason ``no_path``; teleop, above safety, can back it out. Sa
 reverses.
 
 Things that may move: a free-standing compact object (at most ``COMPACT_SIZE`` across,
-not a wall) that was on the path (judged ``moving_lead`` m past the cap's horizon), and
+not a wall: neither a straight piece on one line with its neighbours, which a gap in the
+returns cut from a wall, nor anything made of or bounded by bins ``fill_holes`` held from
+the scan before, which still count as obstacles but are no evidence of an object) that was
+on the path (judged ``moving_lead`` m past the cap's horizon), and
 points that appeared while the car stood where a scan a moment before saw free space,
 are movers. Points ahead within ``moving_margin`` of a mover are judged on a footprint
 widened by ``moving_margin`` on each side, so a person who stepped out of the path, or

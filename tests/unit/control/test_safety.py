@@ -18,6 +18,7 @@ from control.safety import (
     SafetyState,
     bumper_x,
     cap_distance,
+    compact_objects,
     path_poses,
     speed_for,
     stop_distance,
@@ -551,3 +552,47 @@ def test_something_moving_beside_the_path_holds_the_stop() -> None:
     for k in range(30):
         s = still.update(at(k * DT, 0.5), None, k * DT, 0.0, True, 1.0, sent_speed=0.0)
     assert s.state is SafetyState.DRIVE and not s.moving
+
+
+def _by_bearing(x: np.ndarray, y: np.ndarray, *masks: np.ndarray) -> list[np.ndarray]:
+    order = np.argsort(np.arctan2(y, x))
+    return [x[order], y[order], *(m[order] for m in masks)]
+
+
+def test_a_wall_cut_by_filled_points_is_no_compact_object() -> None:
+    # A wall 1 m to the left from 0.5 to 3 m ahead; the bins of a lost packet (0.78-1.1 m)
+    # hold the scan before's returns, 0.3 m farther (the car turned since). The 0.25 m
+    # piece between them and the sector's edge stands "free" by range, but next to held
+    # points nothing says so: no object, and no held point is part of one.
+    phi = np.linspace(math.atan2(1.0, 3.0), math.atan2(1.0, 0.5), 200)
+    r = 1.0 / np.sin(phi)
+    h = (r * np.cos(phi) > 0.76) & (r * np.cos(phi) < 1.11)
+    r = np.where(h, r + 0.3, r)
+    x, y = r * np.cos(phi), r * np.sin(phi)
+    assert compact_objects(x, y).any()  # read without knowing what was held
+    assert not compact_objects(x, y, h).any()
+
+
+def test_a_straight_piece_on_its_neighbours_line_is_wall_a_body_is_not() -> None:
+    # A wall 1 m to the left, seen only at -0.15..0.15 m and beyond 0.6 m (no returns
+    # between): the middle piece is nearer than both neighbours, person-sized, but on
+    # their line.
+    xs = np.concatenate([np.arange(-2.0, -0.6, 0.03), np.arange(-0.15, 0.16, 0.03)])
+    xs = np.concatenate([xs, np.arange(0.6, 2.0, 0.03)])
+    x, y = _by_bearing(xs, np.ones_like(xs))
+    assert not compact_objects(x, y).any()
+    # A person (0.3 m across) 1.5 m ahead with the wall 1 m behind them: compact, also
+    # with held points elsewhere in the scan.
+    a = np.linspace(math.pi / 2, 3 * math.pi / 2, 15)
+    px, py = 1.5 + 0.15 * np.cos(a), 0.15 * np.sin(a)
+    wy = np.linspace(-1.5, 1.5, 60)
+    wy = wy[np.abs(np.arctan2(wy, 2.5)) > 0.12]  # the wall behind the person is hidden
+    wx = np.full(wy.size, 2.5)
+    x, y, h = _by_bearing(
+        np.concatenate([px, wx]),
+        np.concatenate([py, wy]),
+        np.concatenate([np.zeros(15, dtype=bool), np.abs(wy) > 1.2]),
+    )
+    person = np.hypot(x - 1.5, y) < 0.2
+    assert compact_objects(x, y, h)[person].all()
+    assert not compact_objects(x, y, h)[~person].any()
