@@ -216,6 +216,9 @@ class LockstepSim:
         enabled = False
         goal_time: float | None = None
         safety_states: list[tuple[float, str]] = []
+        safety_stops: list[tuple[float, str]] = []
+        safety = self.stack.safety
+        n_stops = safety.stops
         self.out_dir.mkdir(parents=True, exist_ok=True)
         wall0 = time.perf_counter()
         cpu0 = time.process_time()
@@ -265,6 +268,9 @@ class LockstepSim:
                     if t_ev > t_end:
                         break
                     self._advance(t_ev)
+                    if safety.stops != n_stops:  # a STOP began at the last event
+                        n_stops = safety.stops
+                        safety_stops.append((self.t, safety.status.reason.value))
                     if t_scan <= t_timer:
                         self.edge.scans([scans.popleft()], t_ev)
                         continue
@@ -310,6 +316,7 @@ class LockstepSim:
             cpu_time=cpu,
             goal_time=goal_time,
             safety_states=safety_states,
+            safety_stops=safety_stops,
         )
 
 

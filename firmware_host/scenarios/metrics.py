@@ -35,6 +35,10 @@ Names (exactly these keys in ``summary.json``; see ``docs/scenarios.md``):
   ahead: the same test as a false stop's (the footprint swept over the car's U-turn
   length). A run that never leaves the start counts here, not as a run with no false
   stops; a car boxed in (a dead end) does not.
+- ``moving_fraction``: the share of the time after autonomy starts that the car moves
+  (truth speed > 0.05 m/s): a long run's "does it keep driving" figure.
+- ``safety_stops``: safety's transitions into STOP, counted by reason (``obstacle``,
+  ``no_path``, ``stale_scan``, ...); empty when the mode does not record them (HIL).
 - ``time_capped_s``: time safety spent capping navigation's speed (state ``capped``);
   None when the mode does not record safety's state (HIL).
 """
@@ -42,6 +46,7 @@ Names (exactly these keys in ``summary.json``; see ``docs/scenarios.md``):
 from __future__ import annotations
 
 import math
+from collections import Counter
 from typing import Any
 
 import numpy as np
@@ -85,6 +90,7 @@ METRIC_NAMES: tuple[str, ...] = (
     "min_clearance_m",
     "reaction_time_s",
     "stuck_s",
+    "moving_fraction",
     "time_capped_s",
 )
 
@@ -217,6 +223,7 @@ def run_metrics(scenario: Scenario, cfg: Config, world: World, record: RunRecord
         pose = (float(truth.x[i]), float(truth.y[i]), float(truth.yaw[i]))
         if can_go(pose, t):
             stuck += CLEARANCE_EVERY
+    moving_fraction = float(np.mean(truth.speed[after] > MOVING_SPEED)) if after.any() else 0.0
     capped: float | None = None
     if record.safety_states:
         st_t = np.array([s for s, _ in record.safety_states])
@@ -257,6 +264,8 @@ def run_metrics(scenario: Scenario, cfg: Config, world: World, record: RunRecord
         "min_clearance_m": _num(min_clear),
         "reaction_time_s": reaction,
         "stuck_s": round(stuck, 3),
+        "moving_fraction": round(moving_fraction, 4),
+        "safety_stops": dict(Counter(reason for _, reason in record.safety_stops)),
         "time_capped_s": None if capped is None else round(capped, 3),
         "error_samples": int(stats.samples),
         "_series": (t_e, e),
@@ -281,6 +290,8 @@ def check_expect(scenario: Scenario, m: dict[str, Any]) -> list[str]:
     over("max_error_m", x.max_error)
     over("reaction_time_s", x.max_reaction_time)
     over("stuck_s", x.max_stuck)
+    if x.min_moving is not None and m["moving_fraction"] < x.min_moving:
+        why.append(f"moving_fraction {m['moving_fraction']:.3f} < {x.min_moving:g}")
     if m["collisions"] > x.collisions:
         why.append(f"collisions {m['collisions']} > {x.collisions}")
     if m["false_stops"] > x.false_stops:

@@ -62,6 +62,8 @@ class RunRecord:
     goal_time: float | None = None
     #: Safety's state at each truth sample, ``(t, state)`` (lockstep only; empty otherwise).
     safety_states: list[tuple[float, str]] = field(default_factory=list)
+    #: Each transition of safety into STOP, ``(t, reason)`` (lockstep only; empty otherwise).
+    safety_stops: list[tuple[float, str]] = field(default_factory=list)
     exit_code: int = 0
     notes: list[str] = field(default_factory=list)
 

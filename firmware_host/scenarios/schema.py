@@ -57,6 +57,7 @@ The schema (all lengths m, times s, angles rad unless the key says ``_deg``)::
     reach_goal = true                 # default: true when there is a [goal]
     max_reaction_time = 0.3           # reaction_time_s <= this
     max_stuck = 0.0                   # stuck_s <= this (standing with a free path)
+    min_moving = 0.95                 # moving_fraction >= this (moving after the start)
     [config]                          # runtime config overrides, validated like a config
     follower = { fit = "lsq" }        # file: [config.SECTION] KEY = VALUE
 """
@@ -164,6 +165,7 @@ class ExpectSpec:
     reach_goal: bool | None = None
     max_reaction_time: float | None = None
     max_stuck: float | None = None
+    min_moving: float | None = None
 
 
 @dataclass(frozen=True)
@@ -569,6 +571,7 @@ def parse_scenario(raw: Mapping[str, Any], source: str = "scenario") -> Scenario
             "reach_goal",
             "max_reaction_time",
             "max_stuck",
+            "min_moving",
         },
     )
     expect = ExpectSpec(
@@ -581,6 +584,7 @@ def parse_scenario(raw: Mapping[str, Any], source: str = "scenario") -> Scenario
         reach_goal=c.boolean(t, "reach_goal", "expect", None),
         max_reaction_time=c.number(t, "max_reaction_time", "expect", None),
         max_stuck=c.number(t, "max_stuck", "expect", None, lo=0.0),
+        min_moving=c.number(t, "min_moving", "expect", None, lo=0.0, hi=1.0),
     )
     if expect.reach_goal and goal is None:
         c.errors.append("expect.reach_goal: true needs a [goal]")

@@ -193,3 +193,23 @@ def test_aggregate_mean_and_std_ignore_missing() -> None:
     assert means["collisions"] == 1.0 and means["reached_goal"] == 0.5
     assert means["reaction_time_s"] == pytest.approx(0.2) and stds["reaction_time_s"] == 0.0
     assert means["time_to_goal_s"] is None
+
+
+def test_moving_fraction_counts_the_time_after_the_start_and_fails_min_moving(
+    tmp_path: Path,
+) -> None:
+    # Enabled at 1 s, driving 1-7 s, then standing to 10 s: moving 6 of the 9 s after it.
+    t = np.arange(0.0, 10.0, 0.02)
+    speed = np.where((t >= 1.0) & (t < 7.0), 1.0, 0.0)
+    x = np.cumsum(speed) * 0.02
+    write_truth(tmp_path, t, x, np.zeros_like(t), np.zeros_like(t), speed)
+    sc = scenario(run={"settle": 0.0, "enable_at": 1.0}, expect={"min_moving": 0.95})
+    rec = record(tmp_path)
+    rec.enable_time = 1.0
+    rec.safety_stops = [(7.0, "obstacle"), (8.0, "no_path"), (9.0, "obstacle")]
+    m = run_metrics(sc, runtime_config(sc), build_world(sc), rec)
+    assert m["moving_fraction"] == pytest.approx(6.0 / 9.0, abs=0.01)
+    assert m["safety_stops"] == {"obstacle": 2, "no_path": 1}
+    assert any(w.startswith("moving_fraction") for w in check_expect(sc, m))
+    lenient = scenario(run={"settle": 0.0, "enable_at": 1.0}, expect={"min_moving": 0.6})
+    assert not any(w.startswith("moving_fraction") for w in check_expect(lenient, m))

@@ -93,6 +93,7 @@ def test_full_scenario_round_trip() -> None:
         ),
         ({**MINIMAL, "expect": {"must_stop": "yes"}}, "expect.must_stop"),
         ({**MINIMAL, "expect": {"reach_goal": True}}, "expect.reach_goal"),
+        ({**MINIMAL, "expect": {"min_moving": 1.5}}, "expect.min_moving"),
         ({**MINIMAL, "config": {"follower": {"fit": "cubic"}}}, "config.follower.fit"),
     ],
 )
