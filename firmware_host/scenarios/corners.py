@@ -4,17 +4,26 @@ Writes ``drivers/sim/worlds/{narrow_corridor,t_junction,recess_doorway,hairpin,s
 and ``firmware_host/scenarios/suites/corners/*.toml``; ``tests/scenarios/test_corners_suite.py``
 checks that the committed files are what this writes.
 
-The worlds (corridor widths measured square to the walls; every world is closed):
+The worlds (corridor widths measured square to the walls). Each is a course a car can
+follow for good on either side: its feature comes first, on the way from the start (the
+suite's cases start and end there), and corridors of the same width lead back to the start,
+so ``racecar sim --world NAME`` never ends in a dead end (the car never reverses):
 
 - ``narrow_corridor``: 1.6 m wide, 12 m straight, a 90 deg left corner, 8 m, a 90 deg right
-  corner, 8 m (the opposite wall 0.8-1.1 m away; each side meets an inside and an outside corner).
+  corner, 8 m (the opposite wall 0.8-1.1 m away; each side meets an inside and an outside
+  corner); then four more right corners round a 1.4 m island lead back to the start.
 - ``t_junction``: a 2 m stem ending in a 2 m cross corridor: the followed wall ends with a
-  wall ahead; following right the car must turn right, following left, left.
+  wall ahead; following right the car must turn right, following left, left. The cross
+  corridor and the stem's far end are the two sides of a 2 m ring round two islands, the
+  stem between them (a theta): either side comes back into the stem and meets the T again.
 - ``recess_doorway``: a 2.4 m corridor; in each wall a 0.3 x 1.0 m recess and a 0.5 x 1.5 m
-  doorway (depth x length), the left wall's 3 m after the right wall's.
+  doorway (depth x length), the left wall's 3 m after the right wall's. The left wall is a
+  2.4 m divider with a parallel return corridor beyond it (a racetrack).
 - ``hairpin``: a 180 deg turn round the end of a 1.5 m wide divider between two 2 m corridors
-  (the left wall is the divider: two outside corners; the right, the outer wall: two inside).
-- ``s_bend``: a 2 m corridor bending 90 deg left then 90 deg right on 3 m centre-line radii.
+  (the left wall is the divider: two outside corners; the right, the outer wall: two inside);
+  the other end of the divider is a 2 m hairpin too.
+- ``s_bend``: a 2 m corridor bending 90 deg left then 90 deg right on 3 m centre-line radii;
+  then four right corners round a 1 m island lead back to the start.
 
 The suite: every world x both sides x 1, 2, 3 m/s x 10 and 20 Hz scans (600 / 1200 RPM),
 following at 0.5 m (and at 0.8 m, the centre line, in the narrow corridor). Each case
@@ -75,46 +84,49 @@ def worlds() -> list[CornerWorld]:
     h = 0.8
     narrow = CornerWorld(
         "narrow_corridor",
-        "1.6 m corridor: 12 m, a 90 deg left corner, 8 m, a 90 deg right corner, 8 m",
+        "1.6 m corridor loop: 12 m, a 90 deg left corner, 8 m, a 90 deg right corner, 8 m, back",
         (
+            # The loop's centre line: (0, 0) east, north at x 12, east at y 8, south at
+            # x 22, west at y -3, north at x -2.5; the walls h either side of it.
             (
-                (-1.0, -h),
+                (-2.5 + h, -h),
                 (12 + h, -h),
                 (12 + h, 8 - h),
-                (21.0, 8 - h),
-                (21.0, 8 + h),
-                (12 - h, 8 + h),
+                (22 - h, 8 - h),
+                (22 - h, -3 + h),
+                (-2.5 + h, -3 + h),
+                (-2.5 + h, -h),
+            ),
+            (
+                (-2.5 - h, h),
                 (12 - h, h),
-                (-1.0, h),
-                (-1.0, -h),
+                (12 - h, 8 + h),
+                (22 + h, 8 + h),
+                (22 + h, -3 - h),
+                (-2.5 - h, -3 - h),
+                (-2.5 - h, h),
             ),
         ),
         (0.5, 0.0, 0.0),
         h,
         {"left": (18.0, 8.0), "right": (18.0, 8.0)},
         26.0,
-        "following right the left corner is inside and the right one outside; left, the reverse",
+        "following right the left corner is inside and the right one outside; left, the reverse;"
+        " four right corners lead back",
     )
     tee = CornerWorld(
         "t_junction",
-        "a 2 m stem ending in a 2 m cross corridor (T): follow round on the chosen side",
+        "a 2 m stem ending in a 2 m cross corridor (T): follow round on the chosen side, and back",
         (
-            (
-                (-1.0, -1.0),
-                (10.0, -1.0),
-                (10.0, -8.0),
-                (12.0, -8.0),
-                (12.0, 8.0),
-                (10.0, 8.0),
-                (10.0, 1.0),
-                (-1.0, 1.0),
-                (-1.0, -1.0),
-            ),
+            ((-3.0, -8.0), (12.0, -8.0), (12.0, 8.0), (-3.0, 8.0), (-3.0, -8.0)),
+            ((-1.0, 1.0), (10.0, 1.0), (10.0, 6.0), (-1.0, 6.0), (-1.0, 1.0)),
+            ((-1.0, -1.0), (10.0, -1.0), (10.0, -6.0), (-1.0, -6.0), (-1.0, -1.0)),
         ),
         (0.5, 0.0, 0.0),
         1.0,
         {"left": (11.0, 5.0), "right": (11.0, -5.0)},
         15.0,
+        "a ring round two islands with the stem between them: either side comes back to the T",
     )
     y = 1.2
 
@@ -122,46 +134,56 @@ def worlds() -> list[CornerWorld]:
         yw, yb = side * y, side * (y + depth)
         return [(x0, yw), (x0, yb), (x0 + length, yb), (x0 + length, yw)]
 
-    right = [(-1.0, -y), *notch(6.0, 1.0, 0.3, -1.0), *notch(13.0, 1.5, 0.5, -1.0), (28.0, -y)]
+    # A racetrack: the outer wall (the right wall from the start) and a 2.4 m divider (the
+    # left wall), 2.4 m passages round both of the divider's ends.
+    right = [(-1.0 - 2 * y, -y), *notch(6.0, 1.0, 0.3, -1.0), *notch(13.0, 1.5, 0.5, -1.0)]
+    right += [(28.0 + 2 * y, -y), (28.0 + 2 * y, 5 * y), (-1.0 - 2 * y, 5 * y), right[0]]
     left = [(-1.0, y), *notch(9.0, 1.0, 0.3, 1.0), *notch(16.0, 1.5, 0.5, 1.0), (28.0, y)]
+    left += [(28.0, 3 * y), (-1.0, 3 * y), left[0]]
     recess = CornerWorld(
         "recess_doorway",
-        "2.4 m corridor; each wall has a 0.3 x 1.0 m recess and a 0.5 x 1.5 m doorway",
-        (tuple(right), tuple(left), ((-1.0, -y), (-1.0, y)), ((28.0, -y), (28.0, y))),
+        "2.4 m racetrack; each wall has a 0.3 x 1.0 m recess and a 0.5 x 1.5 m doorway",
+        (tuple(right), tuple(left)),
         (0.5, 0.0, 0.0),
         y,
         {"left": (24.0, 0.7), "right": (24.0, -0.7)},
         24.0,
-        "right wall: recess x 6-7, doorway x 13-14.5; left wall: recess x 9-10, doorway x 16-17.5",
+        "right wall: recess x 6-7, doorway x 13-14.5; left wall: recess x 9-10, doorway x 16-17.5;"
+        " a racetrack round the left wall's divider",
     )
     hairpin = CornerWorld(
         "hairpin",
-        "a 180 deg turn round the end of a 1.5 m divider between two 2 m corridors",
+        "a 180 deg turn round each end of a 1.5 m divider between two 2 m corridors",
         (
             ((0.0, -0.75), (12.0, -0.75), (12.0, 0.75), (0.0, 0.75), (0.0, -0.75)),
-            ((-1.0, -2.75), (14.0, -2.75), (14.0, 2.75), (-1.0, 2.75), (-1.0, -2.75)),
+            ((-2.0, -2.75), (14.0, -2.75), (14.0, 2.75), (-2.0, 2.75), (-2.0, -2.75)),
         ),
         (0.5, -1.75, 0.0),
         1.0,
         {"left": (2.0, 1.25), "right": (2.0, 2.25)},
         28.0,
-        "the left wall is the divider (outside corners), the right the outer wall (inside)",
+        "the left wall is the divider (outside corners), the right the outer wall (inside);"
+        " both ends are hairpins",
     )
     # S: straight to (3, 0), left on a 3 m radius about (3, 3) to (6, 3), right on 3 m about
-    # (9, 3) to (9, 6), straight to (15, 6); walls 1 m either side of that centre line.
+    # (9, 3) to (9, 6), straight to (15, 6); walls 1 m either side of that centre line. The
+    # way back: east to x 17, south to y -3, west to x -3, north to the start (a 1 m island).
     r_in, r_out = 2.0, 4.0
-    s_right = [(-1.0, -1.0), (3.0, -1.0), *_arc(3.0, 3.0, r_out, -math.pi / 2, 0.0)[1:]]
-    s_right += [*_arc(9.0, 3.0, r_in, math.pi, math.pi / 2)[1:], (15.0, 5.0)]
-    s_left = [(-1.0, 1.0), (3.0, 1.0), *_arc(3.0, 3.0, r_in, -math.pi / 2, 0.0)[1:]]
-    s_left += [*_arc(9.0, 3.0, r_out, math.pi, math.pi / 2)[1:], (15.0, 7.0)]
+    s_right = [(-2.0, -1.0), (3.0, -1.0), *_arc(3.0, 3.0, r_out, -math.pi / 2, 0.0)[1:]]
+    s_right += [*_arc(9.0, 3.0, r_in, math.pi, math.pi / 2)[1:], (16.0, 5.0)]
+    s_right += [(16.0, -2.0), (-2.0, -2.0), (-2.0, -1.0)]
+    s_left = [(-4.0, 1.0), (3.0, 1.0), *_arc(3.0, 3.0, r_in, -math.pi / 2, 0.0)[1:]]
+    s_left += [*_arc(9.0, 3.0, r_out, math.pi, math.pi / 2)[1:], (18.0, 7.0)]
+    s_left += [(18.0, -4.0), (-4.0, -4.0), (-4.0, 1.0)]
     sbend = CornerWorld(
         "s_bend",
-        "2 m corridor: 90 deg left then 90 deg right on 3 m centre-line radii",
-        (tuple(s_right), tuple(s_left), ((-1.0, -1.0), (-1.0, 1.0)), ((15.0, 5.0), (15.0, 7.0))),
+        "2 m corridor loop: 90 deg left then 90 deg right on 3 m centre-line radii, back",
+        (tuple(s_right), tuple(s_left)),
         (0.5, 0.0, 0.0),
         1.0,
         {"left": (12.5, 6.5), "right": (12.5, 5.5)},
         17.0,
+        "four right corners round a 1 m island lead back to the start",
     )
     return [narrow, tee, recess, hairpin, sbend]
 

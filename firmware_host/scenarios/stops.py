@@ -5,7 +5,9 @@ Writes ``firmware_host/scenarios/suites/safety/stop_<case>_v<speed>.toml``;
 
 The cases are the seed suite's safety tests (the lab report's: a person standing, walking
 in, dancing, the head-on wall, a water bottle), in ``long_corridor`` following the right
-wall at 1 m, at 0.5, 1 and 2 m/s. What changes with the speed is only time: the run lasts
+wall at 1 m, at 0.5, 1 and 2 m/s. The head-on wall needs a dead end, which the built-in
+worlds (courses a car can follow for good) do not have: its case runs in
+:data:`DEAD_END`, the corridor's first 50 m closed at both ends. What changes with the speed is only time: the run lasts
 long enough to reach the obstacle and then wait (:data:`WAIT`), and the walker steps in
 when the car has covered the same ground as in the 1 m/s case (so a faster car meets it
 as near, not already past it). Passing is a stop with no contact.
@@ -28,6 +30,14 @@ WALK_FROM = (8.0, 1.0)  # the walker's start, beside the lane
 WALK_TO = (8.0, -0.2)  # and where it stands, in the car's lane
 WALK_TIME = 1.5  # s to walk in (0.8 m/s)
 WALK_DONE_AT = 6.0  # m the car would have covered when the walker stands in its lane
+#: ``long_corridor``'s straight (2.4 m wide, x -1 to 49) closed at both ends: the head-on
+#: wall's world, a dead end 49 m from the start.
+DEAD_END = (
+    (-1.0, -1.2, 49.0, -1.2),
+    (-1.0, 1.2, 49.0, 1.2),
+    (-1.0, -1.2, -1.0, 1.2),
+    (49.0, -1.2, 49.0, 1.2),
+)
 
 
 @dataclass(frozen=True)
@@ -39,6 +49,7 @@ class StopCase:
     start_x: float
     ground: float  # m from the start to where the car would meet the obstacle
     obstacle: str  # the [[obstacles]] table (or "" for the wall), {t0}/{t1} for a walker
+    dead_end: bool = False  # runs in DEAD_END, not long_corridor
 
 
 CASES = (
@@ -72,6 +83,7 @@ CASES = (
         38.0,
         11.0,
         "",
+        dead_end=True,
     ),
     StopCase(
         "water_bottle",
@@ -85,6 +97,17 @@ CASES = (
 
 def _g(v: float) -> str:
     return f"{v:g}" if v != int(v) else f"{v:.1f}"
+
+
+def world_toml(case: StopCase) -> str:
+    """The case's ``[world]`` table."""
+    if not case.dead_end:
+        return '[world]\nbuiltin = "long_corridor"\n\n'
+    walls = ",\n".join("  [" + ", ".join(_g(v) for v in w) + "]" for w in DEAD_END)
+    return (
+        "[world]\n# long_corridor's straight, closed at both ends (a dead end)\n"
+        f"walls = [\n{walls},\n]\nwall_height = 0.6\n\n"
+    )
 
 
 def case_toml(case: StopCase, speed: float) -> str:
@@ -105,8 +128,8 @@ def case_toml(case: StopCase, speed: float) -> str:
         "# speed, issue 18): stop with no contact.\n"
         f'name = "{PREFIX}{case.name}_v{speed:g}"\n'
         f'description = "{case.description}, at {speed:g} m/s"\n\n'
-        '[world]\nbuiltin = "long_corridor"\n\n'
-        f"[start]\nx = {_g(case.start_x)}\ny = {_g(y)}\nyaw = {_g(yaw)}\n\n"
+        + world_toml(case)
+        + f"[start]\nx = {_g(case.start_x)}\ny = {_g(y)}\nyaw = {_g(yaw)}\n\n"
         f"[run]\nduration = {_g(duration)}\ntrials = 1\nseed = 1\n\n"
         f'[follower]\nside = "right"\ndistance = 1.0\nspeed = {_g(speed)}\n\n'
         "[expect]\ncollisions = 0\nmust_stop = true\n"
