@@ -26,6 +26,8 @@ def test_every_built_in_world_and_side_has_a_case_at_racecar_sims_defaults() -> 
         assert sc.run.duration == 600.0 and sc.run.enable_at == 0.5 and sc.run.seed == 1
         assert sc.lidar == {} and sc.obstacles == () and sc.config == {}
         assert sc.expect.collisions == 0 and sc.expect.min_moving == 0.95
+        # No more stops than min_moving allows at a second each.
+        assert sc.expect.false_stops <= (1.0 - 0.95) * sc.run.duration
         assert sc.world.builtin is not None
         seen.add((sc.world.builtin, sc.follower.side))
     assert seen == {(w, s) for w in builtin_worlds() for s in ("left", "right")}
