@@ -148,7 +148,9 @@ class FollowerParams:
     # The approach to the set line (``approach_angle``): never steeper than the car can
     # level out of before it, never below ``approach_deg``, never above ``approach_max_deg``.
     approach_deg: float = 30.0
-    approach_max_deg: float = 60.0
+    # 30 (the steep approach off): at 60 the car started 1.5 m in front of a wall, with the
+    # wall to follow 5 m off (open_room), fitted the wall behind it and circled or parked.
+    approach_max_deg: float = 30.0
     approach_margin: float = 0.1  # m; the level-out ends this far short of the set line
     data_age: float = 0.035  # s; scan end to the follower (the bench's 25-35 ms)
     parallax_deg: float = 30.0  # extra sector asked of the assembler (``sector``)

@@ -360,7 +360,8 @@ def test_pursuit_does_not_follow_the_far_wall_round_a_narrow_corner(side: str, s
 
 
 def test_the_approach_angle_is_what_the_car_can_level_out_of() -> None:
-    p = FollowerParams()
+    # The law with a 60 degree cap (the default cap, 30, turns the steep approach off).
+    p = FollowerParams(approach_max_deg=60.0)
     lo, hi = math.radians(p.approach_deg), math.radians(p.approach_max_deg)
     # Near the line no angle fits: the small-error floor. Far off at walking pace: the cap.
     assert approach_angle(0.05, 1.0, 0.13, p) == pytest.approx(lo)
