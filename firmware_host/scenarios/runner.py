@@ -19,6 +19,7 @@ from typing import Any, TextIO
 
 from firmware_host.config import Config
 from firmware_host.scenarios.metrics import aggregate, check_expect, run_metrics
+from firmware_host.scenarios.reach import unreachable_goal
 from firmware_host.scenarios.record import Progress, RunRecord
 from firmware_host.scenarios.schema import Scenario, ScenarioError, load_scenario
 from firmware_host.scenarios.setup import (
@@ -148,6 +149,9 @@ def run_scenario(
         world = build_world(scenario)
     except ScenarioSkipped as exc:
         return ScenarioResult(scenario, None, skipped=str(exc))
+    unreachable = unreachable_goal(scenario, world)
+    if unreachable is not None:
+        raise ScenarioError([unreachable], scenario.source or scenario.name)
     cfg = runtime_config(scenario, base, overrides)
     res = ScenarioResult(scenario, cfg)
     n = trials if trials is not None else scenario.run.trials

@@ -7,7 +7,8 @@ from typing import Any
 
 import pytest
 
-from firmware_host.scenarios.runner import builtin_suites
+from firmware_host.scenarios.reach import unreachable_goal
+from firmware_host.scenarios.runner import builtin_suites, run_scenario
 from firmware_host.scenarios.schema import ScenarioError, load_scenario, parse_scenario
 from firmware_host.scenarios.setup import (
     ScenarioSkipped,
@@ -141,3 +142,35 @@ def test_every_shipped_scenario_is_valid() -> None:
         "water_bottle",
     } <= seed
     assert len(set(names)) == len(names) - len(suites["quick"])  # quick reuses seed names
+
+
+def test_every_shipped_goal_is_reachable_from_its_start() -> None:
+    checked = 0
+    for files in builtin_suites().values():
+        for f in files:
+            sc = load_scenario(f)
+            try:
+                world = build_world(sc)
+            except ScenarioSkipped:
+                continue  # the building_31 map is not in a fresh clone
+            assert unreachable_goal(sc, world) is None, sc.name
+            checked += sc.goal is not None
+    assert checked > 100
+
+
+def test_a_goal_behind_a_wall_is_an_error_naming_the_goal(tmp_path: Path) -> None:
+    # hallway_loop's top corridor runs between y = 10.9 (the loop's inside) and 13.1.
+    raw: dict[str, Any] = {
+        "name": "behind",
+        "world": {"builtin": "hallway_loop"},
+        "start": {"x": 23.0, "y": 2.2},
+        "goal": {"x": 22.0, "y": 10.4, "radius": 1.0},  # inside the loop, behind its wall
+    }
+    sc = parse_scenario(raw, "x.toml")
+    why = unreachable_goal(sc, build_world(sc))
+    assert why is not None and why.startswith("goal:") and "(22, 10.4)" in why
+    with pytest.raises(ScenarioError, match="goal: its centre"):
+        run_scenario(sc, mode="lockstep", out=tmp_path)
+    raw["goal"]["y"] = 11.4  # 0.5 m off that wall, in the corridor
+    sc = parse_scenario(raw, "x.toml")
+    assert unreachable_goal(sc, build_world(sc)) is None
