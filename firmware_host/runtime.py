@@ -92,6 +92,15 @@ STOP_SIGNALS: tuple[signal.Signals, ...] = (
 )
 
 
+#: s: the LIDAR task is awake this long before a packet may complete a scan (the rotor
+#: speed's estimate, the event loop's timer and scheduling jitter).
+LIDAR_WAKE_MARGIN = 0.002
+#: s: a shorter sleep saves less than the wake-up costs.
+LIDAR_MIN_SLEEP = 0.002
+#: s: the longest the LIDAR task leaves datagrams in the socket.
+LIDAR_MAX_SLEEP = 0.05
+
+
 class DeviceError(RuntimeError):
     """A device could not be opened; the message says which, where and what to check."""
 
@@ -241,6 +250,8 @@ class RuntimeStats(CycleListener):
     safety_scans: RateMeter = field(default_factory=RateMeter)
     commands_dropped: int = 0
     lidar_stale: int = 0
+    lidar_sleeps: int = 0  # the LIDAR task slept until a packet could complete a scan
+    lidar_late_wakes: int = 0  # ... and a scan completed in the backlog it woke to
 
     def on_output(self, output: OutputStep, scan: LaserScan | None, written: float | None) -> None:
         if written is None:
@@ -365,11 +376,30 @@ class Runtime:
                 self._slots[controller].publish(scan)
 
     async def _lidar_task(self) -> None:
+        receiver, cycle, assembler, stats = self.receiver, self.cycle, self.assembler, self.stats
+        # A backlog older than this is never left in the socket: the output loop's
+        # timeouts (assembler.poll) must see the packets that came.
+        longest = min(LIDAR_MAX_SLEEP, 0.25 * assembler.timeout)
+        slept = False
         while True:
             # Whatever is queued is decoded in one vectorised pass; a lone packet is not held.
-            batch = await self.receiver.receive_batch(64)
-            self.stats.packets.tick(len(batch))
-            self._route(self.cycle.feed([p for p, _ in batch], [t for _, t in batch]))
+            batch = await receiver.receive_batch(64)
+            stats.packets.tick(len(batch))
+            scans = cycle.feed([p for p, _ in batch], [t for _, t in batch])
+            if slept and scans:
+                stats.lidar_late_wakes += 1  # the completing packet waited in the socket
+            self._route(scans)
+            # Until a packet may complete a scan, the ones that come complete nothing:
+            # sleep and read them in one batch (one wake-up instead of one per datagram),
+            # awake LIDAR_WAKE_MARGIN before the first that may, so it is read on arrival.
+            due = assembler.quiet_until()
+            slept = False
+            if due is not None:
+                delay = min(due - LIDAR_WAKE_MARGIN - anyio.current_time(), longest)
+                if delay >= LIDAR_MIN_SLEEP:
+                    stats.lidar_sleeps += 1
+                    slept = True
+                    await anyio.sleep(delay)
 
     async def _follower_task(self) -> None:
         async for scan in self._follower_slot.receive:
@@ -508,6 +538,7 @@ class Runtime:
                 "commands": s.commands_dropped,
             },
             "overruns": self.output_loop.overruns,
+            "lidar_wakes": {"sleeps": s.lidar_sleeps, "late": s.lidar_late_wakes},
             "commands_held": self.resend.held,
             "gc": {
                 "collections": list(self.gc.collections),

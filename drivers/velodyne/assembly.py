@@ -108,6 +108,8 @@ _DUAL = 0x39
 _ANGLE_EPS = 1e-5
 _F_CDEG_TO_RAD = np.float32(math.pi / 18000.0)  # the codec's factor, the same float32
 _CDEG_TO_RAD = math.pi / 18000.0
+#: rpm: the rotor speeds ``quiet_until`` trusts (the Velodyne models spin at 300-1200).
+PACE_RPM = (200.0, 1500.0)
 # A window's plan: (_ACC, first, end) positions taken, (_EMIT, sort key, received time),
 # (_BEGIN, 0, 0.0) a new instance.
 _ACC, _EMIT, _BEGIN = 0, 1, 2
@@ -824,6 +826,10 @@ class RotationAssembler:
         self._defer = True
         self._held: list[tuple[RawPackets, list[float], list[float]]] = []
         self._held_n = 0
+        # The stream's pace, for quiet_until: the last accepted packet's first rotor
+        # azimuth (rad), placed time and packet period, and the rotor's speed (rad/s).
+        self._pace: tuple[float, float, float] | None = None
+        self._omega: float | None = None
 
     # ------------------------------------------------------------------ public API
 
@@ -888,6 +894,67 @@ class RotationAssembler:
             out.sort(key=lambda e: (e[0], e[1]))
         self._maybe_log(arrival[-1])
         return [scan for _i, _k, scan in out]
+
+    def quiet_until(self) -> float | None:
+        """The process-clock time before which no packet of the stream can complete a scan.
+
+        From the last packet accepted and the rotor's speed measured between the last
+        two: the first packet that may cross the edge where a window closes (the
+        rotation's cut, a sector's end) cannot have been placed earlier, and no packet
+        arrives before its placed time (``sensor_clock.py``). A reader may leave the socket
+        alone until then and read the backlog in one batch: the scans, and the feed
+        call that returns each, are the same. None when no stream is known (no packet
+        yet, a rotor speed outside ``PACE_RPM``, or a gap between the last two
+        packets).
+        """
+        pace, omega = self._pace, self._omega
+        if pace is None or omega is None:
+            return None
+        az, placed, period = pace
+        width = omega * period  # the rotor azimuth one packet sweeps
+        gap = _TWO_PI
+        for w in self._windows:
+            g = (w.start + (0.0 if w.is_rotation else w.end) - az) % _TWO_PI
+            if g < 0.5 * width:  # inside the last packet's first half: crossed by it
+                g += _TWO_PI
+            gap = min(gap, g)
+        return placed + gap / omega - period
+
+    def _track_pace(
+        self,
+        azimuth: list[float],
+        accept: list[bool],
+        placed: list[float],
+        tm: _Timing,
+        dual: list[bool],
+    ) -> None:
+        """Remember the last accepted packet and the rotor's speed since the one before."""
+        n = len(placed)
+        if n == 0:
+            return
+        last = len(accept) - 1
+        while not accept[last]:
+            last -= 1
+        period = tm.period_dual if dual[last] else tm.period_single
+        az, t = azimuth[last], placed[-1]
+        prev: tuple[float, float] | None = None
+        if n >= 2:
+            before = last - 1
+            while not accept[before]:
+                before -= 1
+            prev = (azimuth[before], placed[-2])
+        elif self._pace is not None:
+            prev = self._pace[0], self._pace[1]
+        self._omega = None
+        if prev is not None:
+            dt = t - prev[1]
+            # Neighbours only (at most a few packet periods apart): their azimuth step
+            # is a small fraction of a turn, so the wrap is never ambiguous.
+            if 0.0 < dt <= 4.0 * tm.period_single:
+                omega = ((az - prev[0]) % _TWO_PI) / dt
+                if PACE_RPM[0] * _TWO_PI / 60.0 <= omega <= PACE_RPM[1] * _TWO_PI / 60.0:
+                    self._omega = omega
+        self._pace = (az, t, period)
 
     def poll(self, now: float) -> list[LaserScan]:
         """Close windows that timed out by ``now`` (call it when no packet arrives)."""
@@ -1091,6 +1158,7 @@ class RotationAssembler:
             assert batch is not None
             azimuth = batch.firing_azimuth[0::_P].astype(np.float64).tolist()
         accept, placed = self._order(ts, dual, tm, arrival, azimuth)
+        self._track_pace(azimuth, accept, placed, tm, dual)
         # Timeouts are judged on the sensor's timeline: a backlog read late is data
         # that came, not a silence (after a real gap the first packet is placed late).
         for scan in self._timeouts(placed[0] if placed else arrival[-1]):
