@@ -15,7 +15,8 @@ steers along the arc through it (Coulter's pure pursuit):
 
 ``theta`` is the steepest approach the car can still level out of before the set line
 (``approach_angle``): turning from ``theta`` to parallel at the tightest radius it may drive,
-``R(v) = max(wheelbase / tan(max_steering), v^2 / lateral_accel)``, after driving on for the
+``R(v) = max(wheelbase / tan(away_steering), v^2 / lateral_accel)`` (turning away from the
+wall: the servo may reach less that way than ``max_steering``), after driving on for the
 loop's delay ``tau`` (the scan period plus ``data_age``), it must end ``approach_margin``
 short of the line:
 
@@ -72,8 +73,9 @@ wound further while saturated. Its speed is ``speed_schedule``: ``"none"``,
 
 Both laws keep ``line``: the wall beside the car (a line fitted to the followed
 boundary's points from ``side_window`` behind to ``side_ahead`` ahead of the rear axle for
-pursuit, never a wall ahead; the sweep's line for the
-report), which the safety controller uses to tell the followed wall from an obstacle.
+pursuit, never a wall ahead, nor one the car is not alongside (``alongside``); the sweep's
+line for the report), which the safety controller uses to tell the followed wall from an
+obstacle.
 
 No estimate (too few points, or no goal on any circle): ``update`` returns ``None`` and
 counts it. The arbiter's navigation timeout then stops the car if it lasts.
@@ -86,6 +88,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from control.arc import arc_move
 from control.messages import Drive, LaserScan
 from control.road import (
     Boundary,
@@ -140,6 +143,11 @@ class FollowerParams:
     wheelbase: float = 0.325
     lateral_accel: float = 2.0
     max_steering: float = 0.34
+    # The wheels' reach each way where the servo's clamp stops them short of
+    # ``max_steering`` (``None``: ``max_steering``); the level-out's radius is the reach
+    # away from the followed side.
+    reach_left: float | None = None
+    reach_right: float | None = None
     max_gap: float = 0.5  # s; report law: a longer gap between estimates resets e_dot
     ransac_seed: int = 0
     side_window: float = 1.5  # m; boundary points from this far behind abeam ...
@@ -154,6 +162,10 @@ class FollowerParams:
     approach_margin: float = 0.1  # m; the level-out ends this far short of the set line
     data_age: float = 0.035  # s; scan end to the follower (the bench's 25-35 ms)
     parallax_deg: float = 30.0  # extra sector asked of the assembler (``sector``)
+    # The wall beside is one whose nearest point is at most this far behind abeam: a
+    # start headed up to 45 deg away from the wall keeps it, a wall behind the car
+    # (90 deg: the car heads away from it) is not the wall beside.
+    beside_deg: float = 60.0
 
     def __post_init__(self) -> None:
         if self.side not in ("left", "right"):
@@ -178,6 +190,13 @@ class FollowerParams:
     def sigma(self) -> float:
         """+1 for the left wall, -1 for the right."""
         return 1.0 if self.side == "left" else -1.0
+
+    @property
+    def away_steering(self) -> float:
+        """The largest steering angle (rad) the wheels reach turning away from the
+        followed side: the tighter of ``max_steering`` and the servo's reach that way."""
+        reach = self.reach_right if self.side == "left" else self.reach_left
+        return self.max_steering if reach is None else min(self.max_steering, reach)
 
 
 def scheduled_speed(steering: float, p: FollowerParams) -> float:
@@ -204,8 +223,8 @@ def approach_angle(error: float, speed: float, delay: float, p: FollowerParams) 
     """The steepest approach (rad) to the set line from ``error`` m off it at ``speed``.
 
     The largest ``theta`` with ``R (1 - cos theta) + v delay sin theta <= |error| -
-    approach_margin`` (``R`` the tightest radius at ``v``: the steering limit's or the
-    lateral acceleration's), clamped to ``[approach_deg, approach_max_deg]`` (module doc).
+    approach_margin`` (``R`` the tightest radius at ``v`` turning away from the wall:
+    the steering's reach that way, ``away_steering``, or the lateral acceleration's), clamped to ``[approach_deg, approach_max_deg]`` (module doc).
     """
     lo = math.radians(p.approach_deg)
     hi = max(math.radians(p.approach_max_deg), lo)
@@ -213,7 +232,8 @@ def approach_angle(error: float, speed: float, delay: float, p: FollowerParams) 
     if room <= 0.0:
         return lo
     v = max(speed, 0.0)
-    steer = math.tan(min(max(p.max_steering, 1e-6), 1.5))
+    # Levelling out of an approach to the followed wall turns away from it.
+    steer = math.tan(min(max(p.away_steering, 1e-6), 1.5))
     radius = max(p.wheelbase / steer, v * v / p.lateral_accel)
     run = v * max(delay, 0.0)
     # R (1 - cos t) + run sin t = room  <=>  hyp sin(t - phi) = room - R, phi = atan2(R, run):
@@ -223,6 +243,16 @@ def approach_angle(error: float, speed: float, delay: float, p: FollowerParams) 
         return hi
     theta = math.atan2(radius, run) + math.asin(min(max((room - radius) / hyp, -1.0), 1.0))
     return min(max(theta, lo), hi)
+
+
+def alongside(line: WallLine, p: FollowerParams) -> bool:
+    """Whether the car is alongside ``line``: the wall's nearest point (the foot of the
+    perpendicular from the rear axle) is no more than ``beside_deg`` behind the followed
+    side's perpendicular. Past that the wall is behind the car, which heads away from
+    it: not a wall to follow beside, whatever the window holds of it."""
+    along = -line.nx  # how far behind abeam the nearest point lies (robot x, negated)
+    across = p.sigma * line.ny  # toward the followed side
+    return math.atan2(along, across) <= math.radians(p.beside_deg)
 
 
 def curve_speed(kappa: float, p: FollowerParams) -> float:
@@ -363,12 +393,7 @@ class WallFollower:
         if not 0.0 <= dt <= self.params.max_gap:
             return None
         d = max(drive.speed, 0.0) * dt
-        k = math.tan(drive.steering) / self.params.wheelbase
-        yaw = d * k
-        if abs(yaw) <= 1e-9:
-            dx, dy = d, 0.0
-        else:
-            dx, dy = math.sin(yaw) / k, (1.0 - math.cos(yaw)) / k
+        dx, dy, yaw = arc_move(d, math.tan(drive.steering) / self.params.wheelbase)
         # A point p of the old frame is R(yaw) q + (dx, dy) in the new one's terms q.
         c, s = math.cos(yaw), math.sin(yaw)
         nx = c * last.nx + s * last.ny
@@ -397,7 +422,14 @@ class WallFollower:
         recent = self.line
         line = self._side_line(b, scan.stamp)
         reach = p.side_ahead
-        if line is not None:
+        if line is not None and not alongside(line, p):
+            # A wall the window holds but the car is not alongside (its nearest point
+            # behind, the car headed away from it) is not the wall beside: neither kept
+            # as the route nor replaced by the last one (the scan saw it, and it is not
+            # where the car is going).
+            line = None
+            self.line = None
+        elif line is not None:
             self.line = line
             self.error = line.error(p.distance)
         elif recent is not None and 0.0 <= scan.stamp - recent.stamp <= p.max_gap:
@@ -421,15 +453,17 @@ class WallFollower:
         shortest = 0.5
         if line is not None:
             err = line.error(p.distance)
-            theta = approach_angle(err, v_ref, period + p.data_age, p)
-            # A steeper approach needs the line to approach: the wall beside must go on
-            # ahead to where that approach meets the set line (not round an outside
-            # corner, where the wall ends and the error is not an offset from it).
-            meet = abs(err) / math.tan(theta)
-            on = np.abs(line.nx * b.x + line.ny * b.y - line.distance) <= 0.15
-            ahead = b.x[on & (b.x > p.side_ahead)]
-            if ahead.size == 0 or float(ahead.max()) < meet:
-                theta = math.radians(p.approach_deg)
+            theta = math.radians(p.approach_deg)
+            if p.approach_max_deg > p.approach_deg:
+                steep = approach_angle(err, v_ref, period + p.data_age, p)
+                # A steeper approach needs the line to approach: the wall beside must go
+                # on ahead to where that approach meets the set line (not round an
+                # outside corner, where the wall ends and the error is not an offset).
+                meet = abs(err) / math.tan(steep)
+                on = np.abs(line.nx * b.x + line.ny * b.y - line.distance) <= 0.15
+                ahead = b.x[on & (b.x > p.side_ahead)]
+                if ahead.size and float(ahead.max()) >= meet:
+                    theta = steep
             shortest = max(shortest, abs(err) / math.sin(theta))
         la = max(la, shortest)
         beside = None

@@ -564,6 +564,19 @@ def goal(
         best = int(np.argmax(np.where(room, ca, -np.inf)))
         return rho * math.cos(phi[best]), rho * math.sin(phi[best])
     i = int(first[0])
+    if i == 0:
+        # The circle starts on the car's side of the path (headed toward the followed
+        # wall, the circle's abeam point is short of the path). Where the sweep then
+        # crosses the followed boundary's zone and comes out of it again, the circle
+        # crossed the path twice: the first crossing is behind along the path (steering
+        # for it turns the car across the path at full lock), the second is the way on.
+        # With no such crossing (round the end of a wall) the free start stands.
+        zone = room & (cf < p.distance)
+        past = np.flatnonzero(zone)
+        if past.size:
+            later = first[first > past[0]]
+            if later.size:
+                i = int(later[0])
     a = phi[i]
     if i > 0 and vis[i - 1] and ca[i - 1] >= p.clearance and math.isfinite(cf[i]):
         c0, c1 = float(cf[i - 1]), float(cf[i])

@@ -36,8 +36,20 @@ def _pick(cls: type[Any], section: object, **extra: Any) -> Any:
 
 
 def follower_params(cfg: Config) -> FollowerParams:
-    """``[follower]`` (and ``limits.max_steering``) as the follower's parameters."""
-    p: FollowerParams = _pick(FollowerParams, cfg.follower, max_steering=cfg.limits.max_steering)
+    """``[follower]`` (and ``limits.max_steering``) as the follower's parameters, with
+    the wheels' reach each way where ``[vesc]``'s servo clamp stops them short of it."""
+    v = cfg.vesc
+    ends = sorted(
+        (s - v.steering_to_servo_offset) / v.steering_to_servo_gain
+        for s in (v.servo_min, v.servo_max)
+    )
+    p: FollowerParams = _pick(
+        FollowerParams,
+        cfg.follower,
+        max_steering=cfg.limits.max_steering,
+        reach_left=max(ends[1], 0.0),
+        reach_right=max(-ends[0], 0.0),
+    )
     return p
 
 

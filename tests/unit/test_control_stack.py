@@ -5,9 +5,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from firmware_host.config import default_sim_config
-from firmware_host.control_stack import SAFETY_SECTOR, ControlStack
+from firmware_host.control_stack import SAFETY_SECTOR, ControlStack, follower_params
 
 
 def test_safety_sector_covers_the_parallax_of_near_points() -> None:
@@ -75,3 +76,10 @@ def test_safety_caps_navigation_and_its_stop_holds_the_wheels() -> None:
     out, _ = stack.output(t)
     assert status.is_stop and out.active == SAFETY and out.urgent
     assert out.requested == Drive(0.0, held) and held != 0.3
+
+
+def test_the_followers_steering_reach_comes_from_the_servo_clamp() -> None:
+    # The shipped gains: servo = 0.5304 - 1.2135 delta, clamped to [0.15, 0.85].
+    p = follower_params(default_sim_config())
+    assert p.reach_left == pytest.approx((0.5304 - 0.15) / 1.2135)
+    assert p.reach_right == pytest.approx((0.85 - 0.5304) / 1.2135)

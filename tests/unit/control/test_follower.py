@@ -395,3 +395,39 @@ def test_the_wall_followed_a_scan_ago_stays_followed() -> None:
     assert keep[:9].all() and not keep[9:].any()
     # A route no piece is near any more (the wall left the window): chosen afresh.
     assert followed_pieces(xs, ys, cut, p, route=(0.0, 1.0, 3.0)).all()
+
+
+@pytest.mark.parametrize(("side", "s"), [("left", 1.0), ("right", -1.0)])
+def test_headed_at_the_wall_the_goal_is_where_the_path_goes_on(side: str, s: float) -> None:
+    # 2.3 m from the wall (1.3 m off the path at 1 m), headed 35 deg toward it, with the
+    # steep approach on: the look-ahead circle crosses the path twice in front of the
+    # car. The goal is the crossing ahead along the path, not the one behind (which is
+    # nearly abeam: steering for it turns the car across the path at full lock).
+    f, d = _pursue(side, [rotated_wall(s * 2.3, s * math.radians(35.0))], approach_max_deg=60.0)
+    assert f.plan is not None
+    la = f.plan.lookahead
+    bearing = math.degrees(math.atan2(s * f.plan.goal[1], f.plan.goal[0]))
+    ahead = 55.0 - math.degrees(math.acos(1.3 / la))
+    assert bearing == pytest.approx(ahead, abs=3.0)
+    assert abs(d.steering) < f.params.max_steering
+
+
+@pytest.mark.parametrize(("side", "s"), [("left", 1.0), ("right", -1.0)])
+def test_a_wall_behind_the_car_is_not_the_wall_beside(side: str, s: float) -> None:
+    # Started 1.4 m in front of a wall, headed away from it, nothing else near: the wall
+    # behind is in the window (its end toward the followed side) but not beside the car.
+    f, _ = _pursue(side, [((-1.4, -6.0), (-1.4, 6.0))])
+    assert f.line is None
+    # Headed 45 deg away from the wall beside, it is still the wall beside.
+    f, _ = _pursue(side, [rotated_wall(s * 1.0, -s * math.radians(45.0))])
+    assert f.line is not None and f.line.distance == pytest.approx(1.0, abs=0.03)
+
+
+def test_the_level_out_radius_is_the_servos_reach_away_from_the_wall() -> None:
+    # Following the left wall the car levels out turning right: a servo that reaches
+    # less right than max_steering gives a larger radius, so a shallower approach.
+    both = FollowerParams(side="left", approach_max_deg=60.0)
+    short = FollowerParams(side="left", approach_max_deg=60.0, reach_right=0.263)
+    assert short.away_steering == pytest.approx(0.263)
+    assert FollowerParams(side="right", reach_right=0.263).away_steering == both.max_steering
+    assert approach_angle(0.6, 1.0, 0.13, short) < approach_angle(0.6, 1.0, 0.13, both)
