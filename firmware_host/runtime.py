@@ -389,6 +389,9 @@ class Runtime:
             if slept and scans:
                 stats.lidar_late_wakes += 1  # the completing packet waited in the socket
             self._route(scans)
+            if slept:
+                # The backlog's work now, not in the feed of the packet that completes a scan.
+                assembler.flush()
             # Until a packet may complete a scan, the ones that come complete nothing:
             # sleep and read them in one batch (one wake-up instead of one per datagram),
             # awake LIDAR_WAKE_MARGIN before the first that may, so it is read on arrival.

@@ -920,6 +920,16 @@ class RotationAssembler:
             gap = min(gap, g)
         return placed + gap / omega - period
 
+    def flush(self) -> None:
+        """Process the packets held for the next batch now (see ``_may_hold``).
+
+        They complete no scan, so nothing is returned and no scan changes; the next
+        ``feed`` has that much less to do. A reader that has just read a backlog and
+        waits for the packet that completes a scan calls it, so that packet's feed
+        does not carry the backlog's work.
+        """
+        self._release()
+
     def _track_pace(
         self,
         azimuth: list[float],

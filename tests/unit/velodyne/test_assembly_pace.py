@@ -1,4 +1,4 @@
-"""``RotationAssembler.quiet_until``: no packet before it completes a scan, and it lets a reader sleep.
+"""``RotationAssembler.quiet_until`` and ``flush``: what lets the LIDAR task sleep, and costs no scan.
 
 The runtime's LIDAR task sleeps until ``quiet_until()`` (less a margin) and reads the
 backlog in one batch. That is only free if no packet arriving earlier completes a
@@ -9,11 +9,13 @@ bursts), never earlier than the sensor sent them.
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
 import pytest
 
+from control.messages import LaserScan
 from drivers.velodyne.assembly import PACE_RPM, LaserScanProjector, MountPose, RotationAssembler
 from firmware_host.config import default_sim_config
 from firmware_host.control_stack import ControlStack
@@ -103,3 +105,34 @@ def test_unknown_pace_means_no_promise() -> None:
     ps, ts = stream(4, rpm=rpm)
     slow.feed(ps, ts)
     assert slow.quiet_until() is None
+
+
+def _same(a: list[LaserScan], b: list[LaserScan]) -> None:
+    assert len(a) == len(b)
+    for x, y in zip(a, b, strict=True):
+        assert (x.sector, x.seq, x.complete) == (y.sector, y.seq, y.complete)
+        assert (x.stamp, x.oldest, x.received) == (y.stamp, y.oldest, y.received)
+        np.testing.assert_array_equal(x.ranges, y.ranges)
+        np.testing.assert_array_equal(x.covered, y.covered)
+
+
+def test_flush_changes_no_scan() -> None:
+    """Held packets processed early (``flush``) give the same scans from the same feeds."""
+    cfg = default_sim_config()
+    payloads, sent = stream(754 * 2, rpm=600.0, start_deg=100.0)
+    times = (sent + 1.0).tolist()
+    rng = np.random.default_rng(3)
+    cuts = np.sort(rng.choice(np.arange(1, len(payloads)), 400, replace=False)).tolist()
+    flushes = set(rng.choice(len(cuts), 150, replace=False).tolist())
+    runs: list[list[list[LaserScan]]] = []
+    for flush in (False, True):
+        asm = make_assembler(cfg, ControlStack(cfg).sectors)
+        out: list[list[LaserScan]] = []
+        for k, (a, b) in enumerate(itertools.pairwise([0, *cuts, len(payloads)])):
+            out.append(asm.feed(payloads[a:b], times[a:b]))
+            if flush and k in flushes:
+                asm.flush()
+        runs.append(out)
+    assert sum(len(s) for s in runs[0]) > 20
+    for a_scans, b_scans in zip(*runs, strict=True):
+        _same(a_scans, b_scans)
