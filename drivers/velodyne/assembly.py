@@ -113,6 +113,8 @@ PACE_RPM = (200.0, 1500.0)
 # A window's plan: (_ACC, first, end) positions taken, (_EMIT, sort key, received time),
 # (_BEGIN, 0, 0.0) a new instance.
 _ACC, _EMIT, _BEGIN = 0, 1, 2
+#: Packets up to which a window's coverage arcs are added in a Python loop (_cover).
+_COVER_LOOP_PACKETS = 6
 _MAX_HELD = 64  # packets held at most (85 ms at 754 packets/s)
 _Action = tuple[int, int, float]
 _Over = Callable[[int, int], int]  # first position in [a, b) past the end, else b
@@ -523,6 +525,9 @@ class _Window:
         self.chunks: list[tuple[PointBatch, npt.NDArray[np.intp], FloatArray]] = []
         # Rotor phase arcs (rad past start, [lo, hi]) the accepted packets' firings swept.
         self.cover: list[list[float]] = []
+        # Each bin centre's rotor phase, for the start it was computed for (_coverage).
+        self.bin_phase: FloatArray | None = None
+        self.bin_phase_start = math.nan
 
     def clear(self) -> None:
         """A new instance's data (the flags are the planner's)."""
@@ -1527,11 +1532,26 @@ class RotationAssembler:
         arcs of consecutive packets overlap, and a lost or rejected packet leaves a
         gap of about its span.
         """
-        pk = np.arange(a // _P, (e - 1) // _P + 1)
+        faz = ctx.frad if ctx.order() is None else ctx.faz_time()  # by position
+        p0, p1 = a // _P, (e - 1) // _P
+        if p1 - p0 < _COVER_LOOP_PACKETS:
+            # A few packets: the arc loop in Python floats, cheaper than numpy's calls on
+            # tiny arrays; the same operations in float64, so the same arcs.
+            start, cover = w.start, w.cover
+            for b0 in range(p0 * _P, p1 * _P + 1, _P):
+                span_1 = (float(faz[b0 + _P - 1]) - float(faz[b0])) % _TWO_PI
+                tol_1 = span_1 / BLOCKS_PER_PACKET + _ANGLE_EPS
+                arc_lo = (float(faz[max(b0, a)]) - start) % _TWO_PI - tol_1
+                arc_hi = (float(faz[min(b0 + _P, e) - 1]) - start) % _TWO_PI + tol_1
+                if cover and cover[-1][0] <= arc_lo <= cover[-1][1]:
+                    cover[-1][1] = max(cover[-1][1], arc_hi)
+                else:
+                    cover.append([arc_lo, arc_hi])
+            return
+        pk = np.arange(p0, p1 + 1)
         base = pk * _P
         first = np.maximum(base, a)
         last = np.minimum(base + _P, e) - 1
-        faz = ctx.frad if ctx.order() is None else ctx.faz_time()  # by position
         span = np.mod(faz[base + _P - 1].astype(np.float64) - faz[base], _TWO_PI)
         tol = span / BLOCKS_PER_PACKET + _ANGLE_EPS
         lo = np.mod(faz[first].astype(np.float64) - w.start, _TWO_PI) - tol
@@ -1562,9 +1582,12 @@ class RotationAssembler:
         """Which of the window's bins the arcs swept: a bin counts when the rotor phase
         of its centre lies in one (through the mount yaw; a tilt or per-laser azimuth
         offsets move a point by at most the window margins)."""
-        p = self.projector
-        psi = p.angle_min + (w.first_bin + np.arange(w.n_bins)) * p.angle_increment
-        phase = np.mod(p.sense * (psi - p.psi0) - w.start, _TWO_PI)
+        phase = w.bin_phase
+        if phase is None or w.bin_phase_start != w.start:
+            p = self.projector
+            psi = p.angle_min + (w.first_bin + np.arange(w.n_bins)) * p.angle_increment
+            phase = w.bin_phase = np.mod(p.sense * (psi - p.psi0) - w.start, _TWO_PI)
+            w.bin_phase_start = w.start
         covered = np.zeros(w.n_bins, dtype=np.bool_)
         for arc_lo, arc_hi in w.cover:
             covered |= (phase >= arc_lo) & (phase <= arc_hi)

@@ -105,3 +105,29 @@ def test_a_timed_out_scan_marks_what_never_came() -> None:
 def test_synthetic_scans_need_no_mask() -> None:
     s = LaserScan(-math.pi, 0.1, np.full(10, np.inf), stamp=0.0, oldest=0.0, received=0.0)
     assert s.covered is None and s.uncovered == 0
+
+
+@pytest.mark.parametrize("step", [1, 3, 9, 40])
+def test_the_small_batch_arc_loop_makes_the_vectorised_arcs(
+    step: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``_cover`` adds a few packets' arcs in a Python loop, more in numpy: the same arcs."""
+    import drivers.velodyne.assembly as assembly
+
+    payloads, t = stream(700, rpm=600.0, start_deg=33.0)
+    lost = set(range(100, 700, 97)) | {350, 351, 352}  # gaps: arcs that do not merge
+    keep = [i for i in range(len(payloads)) if i not in lost]
+    payloads, t = [payloads[i] for i in keep], t[keep]
+    runs: list[tuple[list[LaserScan], list[list[list[float]]]]] = []
+    for loop_packets in (assembly._COVER_LOOP_PACKETS, 0):
+        monkeypatch.setattr(assembly, "_COVER_LOOP_PACKETS", loop_packets)
+        asm = _assembler(yaw_deg=60.0)
+        asm._defer = False  # every batch through _cover as it is cut
+        scans = _feed(asm, payloads, t, step)
+        runs.append((scans, [list(map(list, w.cover)) for w in asm._windows]))
+    (a, arcs_a), (b, arcs_b) = runs
+    assert arcs_a == arcs_b
+    assert len(a) == len(b) and any(s.uncovered for s in a)
+    for x, y in zip(a, b, strict=True):
+        assert x.covered is not None and y.covered is not None
+        assert np.array_equal(x.covered, y.covered)
