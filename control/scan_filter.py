@@ -175,7 +175,13 @@ def running_median(values: FloatArray, window: int) -> FloatArray:
         return same
     padded = np.pad(values, h, mode="reflect" if values.size > h else "edge")
     windows = np.lib.stride_tricks.sliding_window_view(padded, 2 * h + 1)
-    med: FloatArray = np.median(windows, axis=1)
+    if padded.dtype.kind != "f" or np.isnan(padded).any():
+        # np.median's own rules: a NaN in a window gives NaN, integers give floats.
+        with_nan: FloatArray = np.median(windows, axis=1)
+        return with_nan
+    # An odd window's median is its middle order statistic: what np.median computes
+    # (the mean of that one value), without its general-purpose overhead.
+    med: FloatArray = np.partition(windows, h, axis=1)[:, h]
     return med
 
 

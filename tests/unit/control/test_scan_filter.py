@@ -13,6 +13,7 @@ from control.scan_filter import (
     extract_points,
     front_cone_angles,
     mad_inliers,
+    running_median,
     side_sector_angles,
     slice_sector,
 )
@@ -172,3 +173,24 @@ def test_a_far_wall_with_more_bins_does_not_make_the_near_wall_outliers() -> Non
     assert np.count_nonzero(near) >= 0.9 * n_near
     assert np.count_nonzero(np.abs(pts.x - 3.7) < 0.05) > 50
     assert not np.any(pts.ranges > 20.0)
+
+
+@pytest.mark.parametrize("window", [2, 3, 5, 11, 12])
+@pytest.mark.parametrize("n", [2, 3, 6, 40, 1000])
+def test_running_median_is_numpys_median_of_each_window(window: int, n: int) -> None:
+    """The order-statistic running median equals np.median of the same windows, bit for bit."""
+    rng = np.random.default_rng(n * 100 + window)
+    h = window // 2
+    for trial in range(20):
+        v = rng.uniform(0.05, 30.0, n)
+        v[rng.random(n) < 0.2] = np.inf
+        v[rng.random(n) < 0.1] = np.round(v[0], 1)  # ties
+        if trial % 5 == 4:
+            v[rng.integers(n)] = np.nan
+        if trial % 7 == 6:
+            v = v.astype(np.float32)
+        padded = np.pad(v, h, mode="reflect" if v.size > h else "edge")
+        ref = np.median(np.lib.stride_tricks.sliding_window_view(padded, 2 * h + 1), axis=1)
+        got = running_median(v, window)
+        assert got.dtype == ref.dtype
+        np.testing.assert_array_equal(got, ref)
