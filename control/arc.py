@@ -1,8 +1,9 @@
 """The kinematic bicycle's arc: where a constant command takes the rear axle.
 
-A leaf module (``math`` only), like ``control.messages``: the follower moves its last
-wall along the car's last arc, and the simulated car predicts its pose the same way, so
-the arc is written once.
+The follower's model of the car: it moves its last wall along the last command's arc.
+The simulated car integrates its own kinematics (``drivers.sim.vehicle``) and does not
+use this: the plant and the controller's model of it stay independent, so an error in
+the model shows in the simulation instead of agreeing with itself by construction.
 """
 
 from __future__ import annotations

@@ -39,7 +39,6 @@ import numpy as np
 import numpy.typing as npt
 import structlog
 
-from control.arc import arc_move
 from drivers.sim.obstacles import obstacle_arrays
 from drivers.sim.world import Pose2D, World
 
@@ -200,9 +199,15 @@ class Vehicle:
         current speed and steering: what the sensor sees while a batch of its packets
         is cast at once."""
         ds = self._v * (t - self._t)
-        dx, dy, dyaw = arc_move(ds, math.tan(self._delta) / self.params.wheelbase)
-        c, s = math.cos(self._yaw), math.sin(self._yaw)
-        return (self._x + c * dx - s * dy, self._y + s * dx + c * dy, self._yaw + dyaw)
+        dyaw = ds * math.tan(self._delta) / self.params.wheelbase
+        if abs(dyaw) > 1e-9:
+            radius = ds / dyaw
+            x = self._x + radius * (math.sin(self._yaw + dyaw) - math.sin(self._yaw))
+            y = self._y - radius * (math.cos(self._yaw + dyaw) - math.cos(self._yaw))
+        else:
+            x = self._x + ds * math.cos(self._yaw)
+            y = self._y + ds * math.sin(self._yaw)
+        return (x, y, self._yaw + dyaw)
 
     # ------------------------------------------------------------------ integration
 

@@ -1,8 +1,8 @@
 """The dependency direction of DESIGN.md, checked on the source.
 
-firmware_host -> drivers, firmware_host -> control; drivers may use only the leaf
-modules control.messages and control.arc from control; control imports nothing from
-drivers or firmware_host; the leaves import only numpy and the standard library.
+firmware_host -> drivers, firmware_host -> control; drivers may use only
+control.messages from control; control imports nothing from drivers or
+firmware_host; control/messages.py imports only numpy and the standard library.
 """
 
 from __future__ import annotations
@@ -43,14 +43,13 @@ def test_drivers_use_only_the_messages(path: Path) -> None:
     names = project_imports(path)
     assert not {n for n in names if n.split(".")[0] == "firmware_host"}, path.name
     control = {n for n in names if n.split(".")[0] == "control"}
-    assert control <= {"control"} | {
-        n for n in control if n.split(".")[:2] in (["control", "messages"], ["control", "arc"])
+    assert control <= {"control", "control.messages"} | {
+        n for n in control if n.startswith("control.messages.")
     }, f"{path.name} imports {control}"
 
 
-@pytest.mark.parametrize("leaf", ["messages.py", "arc.py"])
-def test_the_shared_control_modules_are_leaves(leaf: str) -> None:
-    names = project_imports(REPO / "control" / leaf)
+def test_messages_is_a_leaf() -> None:
+    names = project_imports(REPO / "control" / "messages.py")
     top = {n.split(".")[0] for n in names}
     allowed = {"numpy", "__future__"} | set(sys.stdlib_module_names)
     assert top <= allowed, top - allowed

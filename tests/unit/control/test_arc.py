@@ -1,4 +1,4 @@
-"""The bicycle's arc (control.arc), shared by the follower and the simulated car."""
+"""The bicycle's arc (control.arc), the follower's model of where a command takes the car."""
 
 from __future__ import annotations
 
