@@ -430,23 +430,31 @@ def close_holes(angles: FloatArray, ranges: FloatArray, bridge_length: float) ->
     edges = np.diff(miss.astype(np.int8))
     starts = np.flatnonzero(edges == 1) + 1
     ends = np.flatnonzero(edges == -1) + 1  # exclusive
-    for a in starts:
-        later = ends[ends > a]
-        if later.size == 0:
-            break
-        e = int(later[0])
-        i, j = int(a) - 1, e  # the returns on either side
-        xi, yi = ranges[i] * math.cos(angles[i]), ranges[i] * math.sin(angles[i])
-        xj, yj = ranges[j] * math.cos(angles[j]), ranges[j] * math.sin(angles[j])
-        if math.hypot(xj - xi, yj - yi) > bridge_length:
-            continue
-        th = angles[i + 1 : j]
-        # The ray at bearing th meets the chord P_i P_j at range t (2-D cross products).
-        ex, ey = xj - xi, yj - yi
-        den = np.cos(th) * ey - np.sin(th) * ex
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = (xi * ey - yi * ex) / den
-        out[i + 1 : j] = np.where(np.isfinite(t) & (t > 0.0), t, np.minimum(ranges[i], ranges[j]))
+    # A run's end is the first end after its start; a run to the last bin has none.
+    nxt = np.searchsorted(ends, starts, side="right")
+    has = nxt < ends.size
+    r, th_all = ranges.tolist(), angles.tolist()
+    bridged: list[tuple[int, int, float, float, float, float, float]] = []
+    for a, e in zip(starts[has].tolist(), ends[nxt[has]].tolist(), strict=True):
+        i, j = a - 1, e  # the returns on either side
+        xi, yi = r[i] * math.cos(th_all[i]), r[i] * math.sin(th_all[i])
+        xj, yj = r[j] * math.cos(th_all[j]), r[j] * math.sin(th_all[j])
+        if math.hypot(xj - xi, yj - yi) <= bridge_length:
+            bridged.append((i, j, xi, yi, xj - xi, yj - yi, min(r[i], r[j])))
+    if not bridged:
+        return out
+    # Every bridged run's bins at once, each with its run's chord.
+    i0, j0, xi_r, yi_r, ex_r, ey_r, near = (np.array(c) for c in zip(*bridged, strict=True))
+    count = j0 - i0 - 1
+    bins = np.repeat(i0 + 1 - (np.cumsum(count) - count), count) + np.arange(int(count.sum()))
+    th = angles[bins]
+    xi, yi = np.repeat(xi_r, count), np.repeat(yi_r, count)
+    ex, ey = np.repeat(ex_r, count), np.repeat(ey_r, count)
+    # The ray at bearing th meets the chord P_i P_j at range t (2-D cross products).
+    den = np.cos(th) * ey - np.sin(th) * ex
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (xi * ey - yi * ex) / den
+    out[bins] = np.where(np.isfinite(t) & (t > 0.0), t, np.repeat(near, count))
     return out
 
 
