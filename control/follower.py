@@ -89,7 +89,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from control.arc import arc_move
-from control.messages import Drive, LaserScan
+from control.messages import Drive, FloatArray, LaserScan
 from control.road import (
     Boundary,
     RoadParams,
@@ -106,6 +106,8 @@ from control.wall_fit import FIT_METHODS, FitParams, WallLine, fit_wall
 LAWS: tuple[str, ...] = ("pursuit", "report")
 SPEED_SCHEDULES: tuple[str, ...] = ("none", "steering", "curvature")
 REPORT_SECTOR_DEG = 120.0  # the report's sweep (section 2.1.1.1)
+# m; a point this near the fitted line is on it (the fit's and the wall's roughness).
+ON_LINE = 0.15
 
 
 @dataclass(frozen=True)
@@ -156,9 +158,9 @@ class FollowerParams:
     # The approach to the set line (``approach_angle``): never steeper than the car can
     # level out of before it, never below ``approach_deg``, never above ``approach_max_deg``.
     approach_deg: float = 30.0
-    # 30 (the steep approach off): at 60 the car started 1.5 m in front of a wall, with the
-    # wall to follow 5 m off (open_room), fitted the wall behind it and circled or parked.
-    approach_max_deg: float = 30.0
+    # Beyond 60 deg the approach saves little time and pure pursuit's arc overshoots the
+    # chord's heading.
+    approach_max_deg: float = 60.0
     approach_margin: float = 0.1  # m; the level-out ends this far short of the set line
     data_age: float = 0.035  # s; scan end to the follower (the bench's 25-35 ms)
     parallax_deg: float = 30.0  # extra sector asked of the assembler (``sector``)
@@ -219,23 +221,30 @@ def lookahead(speed: float, p: FollowerParams) -> float:
     return min(max(p.lookahead_time * max(speed, 0.0), p.lookahead_min), p.lookahead_max)
 
 
+def level_radius(speed: float, p: FollowerParams) -> float:
+    """The tightest radius (m) the car may drive at ``speed`` turning away from the
+    followed side: the steering's reach that way (``away_steering``) or the lateral
+    acceleration's, whichever is larger. The level-out onto the set line and the turn
+    an inside corner needs both turn this way."""
+    v = max(speed, 0.0)
+    steer = math.tan(min(max(p.away_steering, 1e-6), 1.5))
+    return max(p.wheelbase / steer, v * v / p.lateral_accel)
+
+
 def approach_angle(error: float, speed: float, delay: float, p: FollowerParams) -> float:
     """The steepest approach (rad) to the set line from ``error`` m off it at ``speed``.
 
     The largest ``theta`` with ``R (1 - cos theta) + v delay sin theta <= |error| -
-    approach_margin`` (``R`` the tightest radius at ``v`` turning away from the wall:
-    the steering's reach that way, ``away_steering``, or the lateral acceleration's), clamped to ``[approach_deg, approach_max_deg]`` (module doc).
+    approach_margin`` (``R`` = ``level_radius``), clamped to ``[approach_deg,
+    approach_max_deg]`` (module doc).
     """
     lo = math.radians(p.approach_deg)
     hi = max(math.radians(p.approach_max_deg), lo)
     room = abs(error) - p.approach_margin
     if room <= 0.0:
         return lo
-    v = max(speed, 0.0)
-    # Levelling out of an approach to the followed wall turns away from it.
-    steer = math.tan(min(max(p.away_steering, 1e-6), 1.5))
-    radius = max(p.wheelbase / steer, v * v / p.lateral_accel)
-    run = v * max(delay, 0.0)
+    radius = level_radius(speed, p)
+    run = max(speed, 0.0) * max(delay, 0.0)
     # R (1 - cos t) + run sin t = room  <=>  hyp sin(t - phi) = room - R, phi = atan2(R, run):
     # the left side grows with t up to t = phi + pi/2, past any cap used here.
     hyp = math.hypot(radius, run)
@@ -243,6 +252,63 @@ def approach_angle(error: float, speed: float, delay: float, p: FollowerParams) 
         return hi
     theta = math.atan2(radius, run) + math.asin(min(max((room - radius) / hyp, -1.0), 1.0))
     return min(max(theta, lo), hi)
+
+
+def approach_length(theta: float, error: float, speed: float, delay: float, p: FollowerParams) -> float:
+    """The length (m) along the set line that an approach at ``theta`` uses, from where
+    the car heads ``theta`` at the line ``|error|`` off it to where it is parallel on it:
+    the delay's run ``v delay``, the straight, and the level-out on ``level_radius``."""
+    t = min(max(theta, 1e-3), 0.5 * math.pi - 1e-3)
+    radius = level_radius(speed, p)
+    run = max(speed, 0.0) * max(delay, 0.0)
+    room = max(abs(error) - p.approach_margin, 0.0)
+    straight = max(room - radius * (1.0 - math.cos(t)) - run * math.sin(t), 0.0)
+    return run * math.cos(t) + straight / math.tan(t) + radius * math.sin(t)
+
+
+def path_length(xs: FloatArray, ys: FloatArray, line: WallLine, p: FollowerParams) -> float:
+    """How far (m) the set line runs ahead of the car before it meets what blocks it.
+
+    Measured along the line ``distance`` from ``line`` (the wall beside), from the foot of
+    the perpendicular from the rear axle, to its first point nearer than ``distance -
+    ON_LINE`` to a return in ``xs, ys`` (robot frame): a wall ahead, or a wall beside that
+    bends toward the car. Nothing seen in the way: ``inf`` (what the scan does not cover
+    is judged again as it comes into view, scan by scan).
+    """
+    if xs.size == 0:
+        return math.inf
+    nx, ny, sigma = line.nx, line.ny, p.sigma
+    tx, ty = sigma * ny, -sigma * nx  # along the wall, the way the car drives it
+    if tx < 0.0:  # headed more than 90 deg from the wall's direction: not this geometry
+        return math.inf
+    c = nx * xs + ny * ys - (line.distance - p.distance)  # offset from the set line
+    s = tx * xs + ty * ys
+    reach = p.distance - ON_LINE
+    near = (np.abs(c) < reach) & (s > 0.0)
+    if not bool(np.any(near)):
+        return math.inf
+    first = s[near] - np.sqrt(reach * reach - c[near] * c[near])
+    return max(float(first.min()), 0.0)
+
+
+def fitting_approach(
+    error: float, speed: float, delay: float, free: float, p: FollowerParams
+) -> float:
+    """The steepest approach (rad) in ``[approach_deg, approach_angle]`` whose approach
+    and level-out, then the delay's run and a turn on ``level_radius`` (the inside corner
+    the wall ahead asks for), fit in ``free`` m of the set line (``path_length``);
+    ``approach_deg`` if none does (module doc)."""
+    lo = math.radians(p.approach_deg)
+    steep = approach_angle(error, speed, delay, p)
+    if steep <= lo or math.isinf(free):
+        return steep
+    turn = max(speed, 0.0) * max(delay, 0.0) + level_radius(speed, p) + ON_LINE
+    steps = max(int(math.ceil(math.degrees(steep - lo))), 1)
+    for k in range(steps + 1):
+        theta = steep - (steep - lo) * k / steps
+        if approach_length(theta, error, speed, delay, p) + turn <= free:
+            return theta
+    return lo
 
 
 def alongside(line: WallLine, p: FollowerParams) -> bool:
@@ -455,12 +521,19 @@ class WallFollower:
             err = line.error(p.distance)
             theta = math.radians(p.approach_deg)
             if p.approach_max_deg > p.approach_deg:
-                steep = approach_angle(err, v_ref, period + p.data_age, p)
+                # The steepest approach that the road ahead has room for: its level-out
+                # and the turn a wall ahead then asks for must fit before the set line
+                # meets that wall (``fitting_approach``; every bin of the scan counts,
+                # free-standing objects' aside, which ``boundary`` already dropped).
+                seen = np.isfinite(b.ranges) & (b.ranges > 0.0)
+                rs, th = b.ranges[seen], b.angles[seen]
+                free = path_length(rs * np.cos(th), rs * np.sin(th), line, p)
+                steep = fitting_approach(err, v_ref, period + p.data_age, free, p)
                 # A steeper approach needs the line to approach: the wall beside must go
                 # on ahead to where that approach meets the set line (not round an
                 # outside corner, where the wall ends and the error is not an offset).
                 meet = abs(err) / math.tan(steep)
-                on = np.abs(line.nx * b.x + line.ny * b.y - line.distance) <= 0.15
+                on = np.abs(line.nx * b.x + line.ny * b.y - line.distance) <= ON_LINE
                 ahead = b.x[on & (b.x > p.side_ahead)]
                 if ahead.size and float(ahead.max()) >= meet:
                     theta = steep
