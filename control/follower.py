@@ -254,7 +254,9 @@ def approach_angle(error: float, speed: float, delay: float, p: FollowerParams) 
     return min(max(theta, lo), hi)
 
 
-def approach_length(theta: float, error: float, speed: float, delay: float, p: FollowerParams) -> float:
+def approach_length(
+    theta: float, error: float, speed: float, delay: float, p: FollowerParams
+) -> float:
     """The length (m) along the set line that an approach at ``theta`` uses, from where
     the car heads ``theta`` at the line ``|error|`` off it to where it is parallel on it:
     the delay's run ``v delay``, the straight, and the level-out on ``level_radius``."""
@@ -303,7 +305,7 @@ def fitting_approach(
     if steep <= lo or math.isinf(free):
         return steep
     turn = max(speed, 0.0) * max(delay, 0.0) + level_radius(speed, p) + ON_LINE
-    steps = max(int(math.ceil(math.degrees(steep - lo))), 1)
+    steps = max(math.ceil(math.degrees(steep - lo)), 1)
     for k in range(steps + 1):
         theta = steep - (steep - lo) * k / steps
         if approach_length(theta, error, speed, delay, p) + turn <= free:
