@@ -349,13 +349,15 @@ class Plan:
     """One pursuit step's geometry, for telemetry and tests.
 
     ``goal`` the steering goal (robot frame), ``lookahead`` its radius, ``curvature`` the
-    arc to it, ``speed_limit`` the road's speed (before ``min_speed`` and the set speed).
+    arc to it, ``speed_limit`` the road's speed (before ``min_speed`` and the set speed),
+    ``approach`` the approach angle (rad) that bounded the circles (``approach_angle``).
     """
 
     goal: tuple[float, float]
     lookahead: float
     curvature: float
     speed_limit: float
+    approach: float = 0.0
 
 
 class WallFollower:
@@ -519,6 +521,7 @@ class WallFollower:
         # pure pursuit's large-error fix, the gains only fall): a shorter one need not
         # reach the path at all, and its first free point, abeam, is full lock toward it.
         shortest = 0.5
+        theta = math.radians(p.approach_deg)
         if line is not None:
             err = line.error(p.distance)
             theta = math.radians(p.approach_deg)
@@ -590,7 +593,7 @@ class WallFollower:
             limit = min(limit, math.sqrt(p.lateral_accel * room))
         floor = min(p.min_speed, p.speed)
         speed = min(p.speed, max(floor, limit))
-        self.plan = Plan(target, la, kappa, limit)
+        self.plan = Plan(target, la, kappa, limit, theta)
         self.estimates += 1
         drive = Drive(speed=speed, steering=steering)
         self.last_drive = drive

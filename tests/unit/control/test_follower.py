@@ -13,7 +13,11 @@ from control.follower import (
     FollowerParams,
     WallFollower,
     approach_angle,
+    approach_length,
+    fitting_approach,
+    level_radius,
     lookahead,
+    path_length,
     scheduled_speed,
     sector_angles,
 )
@@ -360,7 +364,6 @@ def test_pursuit_does_not_follow_the_far_wall_round_a_narrow_corner(side: str, s
 
 
 def test_the_approach_angle_is_what_the_car_can_level_out_of() -> None:
-    # The law with a 60 degree cap (the default cap, 30, turns the steep approach off).
     p = FollowerParams(approach_max_deg=60.0)
     lo, hi = math.radians(p.approach_deg), math.radians(p.approach_max_deg)
     # Near the line no angle fits: the small-error floor. Far off at walking pace: the cap.
@@ -431,3 +434,58 @@ def test_the_level_out_radius_is_the_servos_reach_away_from_the_wall() -> None:
     assert short.away_steering == pytest.approx(0.263)
     assert FollowerParams(side="right", reach_right=0.263).away_steering == both.max_steering
     assert approach_angle(0.6, 1.0, 0.13, short) < approach_angle(0.6, 1.0, 0.13, both)
+
+
+@pytest.mark.parametrize(("side", "s"), SIDES)
+def test_the_path_runs_to_where_a_wall_ahead_blocks_it(side: str, s: float) -> None:
+    # A wall 1.5 m beside (the set line 0.5 m off it) and a wall across at x = 4: the set
+    # line's first point nearer than distance - ON_LINE (0.85 m) to that wall is 4 - 0.85.
+    p = FollowerParams(side=side, distance=1.0)
+    line = _line(side, 1.5)
+    ys = s * np.linspace(-3.0, 1.5, 200)
+    xs = np.full(ys.size, 4.0)
+    assert path_length(xs, ys, line, p) == pytest.approx(3.15, abs=0.01)
+    # The followed wall itself (1 m from the set line) and what lies behind do not block.
+    bx = np.linspace(-5.0, 8.0, 300)
+    wall_pts = (bx, np.full(bx.size, s * 1.5))
+    assert math.isinf(path_length(*wall_pts, line, p))
+    assert math.isinf(path_length(np.full(50, -3.0), s * np.linspace(-3, 1, 50), line, p))
+    # Headed 30 deg at the wall, the length is still measured along the line.
+    tilted = _line(side, 1.5, m=s * math.tan(math.radians(-30.0)))
+    rx, ry = np.full(200, 4.0), s * np.linspace(-3.0, 3.0, 200)
+    c = tilted.nx * rx + tilted.ny * ry - 0.5
+    along = s * tilted.ny * rx - s * tilted.nx * ry
+    expect = float(np.min((along - np.sqrt(np.maximum(0.85**2 - c * c, 0.0)))[np.abs(c) < 0.85]))
+    assert path_length(rx, ry, tilted, p) == pytest.approx(expect, abs=1e-9)
+
+
+def test_the_steep_approach_is_only_as_steep_as_the_road_ahead_has_room_for() -> None:
+    p = FollowerParams(side="left", approach_max_deg=60.0)
+    lo = math.radians(p.approach_deg)
+    e, v, tau = 1.5, 1.0, 0.135
+    steep = approach_angle(e, v, tau, p)
+    assert steep > lo
+    # Nothing ahead: the steepest the car can level out of.
+    assert fitting_approach(e, v, tau, math.inf, p) == steep
+    turn = v * tau + level_radius(v, p) + 0.15
+    # Room for exactly the steepest approach, its level-out and the turn after it.
+    room = approach_length(steep, e, v, tau, p) + turn
+    assert fitting_approach(e, v, tau, room + 1e-6, p) == pytest.approx(steep)
+    # A little less: a shallower angle that fits, if one does; none: the floor.
+    mid = fitting_approach(e, v, tau, room - 0.05, p)
+    assert lo <= mid < steep
+    assert mid == lo or approach_length(mid, e, v, tau, p) + turn <= room - 0.05
+    assert fitting_approach(e, v, tau, 0.5, p) == lo
+
+
+@pytest.mark.parametrize(("side", "s"), SIDES)
+def test_a_wall_ahead_holds_the_approach_at_the_floor(side: str, s: float) -> None:
+    # 2.5 m from the wall (1.5 m off the line at 1 m), parallel, at 1 m/s: the steep
+    # approach. With a wall across 3 m ahead the approach, its level-out and the corner's
+    # turn do not fit before the set line meets it: the floor.
+    lo = math.radians(30.0)
+    f, _ = _pursue(side, [wall(s * 2.5)], approach_max_deg=60.0)
+    assert f.plan is not None and f.plan.approach > lo + math.radians(10.0)
+    ahead = [wall(s * 2.5, x0=-10.0, x1=3.0), ((3.0, s * 2.5), (3.0, -s * 3.0))]
+    f, _ = _pursue(side, ahead, approach_max_deg=60.0)
+    assert f.plan is not None and f.plan.approach == pytest.approx(lo)
