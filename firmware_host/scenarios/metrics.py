@@ -30,8 +30,8 @@ Names (exactly these keys in ``summary.json``; see ``docs/scenarios.md``):
 - ``reaction_time_s``: from an ``[[obstacles]]`` entry first being in the car's corridor
   within the stop distance (truth) to the zero command that stopped the car (negative
   when it stopped earlier); None when no obstacle ever entered the path.
-- ``stuck_s``: time after autonomy starts that the car stands, commanded to (zero
-  speed; not in a collision), although some steering within its lock gives a free path
+- ``stuck_s``: time after autonomy starts that the car stands, commanded to (a zero
+  command sent since autonomy started; not in a collision), although some steering within its lock gives a free path
   ahead: the same test as a false stop's (the footprint swept over the car's U-turn
   length). A run that never leaves the start counts here, not as a run with no false
   stops; a car boxed in (a dead end) does not.
@@ -218,7 +218,9 @@ def run_metrics(scenario: Scenario, cfg: Config, world: World, record: RunRecord
             continue
         next_t = t + CLEARANCE_EVERY
         j = int(np.searchsorted(cmd_t, t, side="right")) - 1
-        if j >= 0 and cmd_v[j] != 0.0:
+        if j < 0 or cmd_t[j] < record.enable_time:
+            continue  # no command since autonomy started yet (the first is a scan away)
+        if cmd_v[j] != 0.0:
             continue  # commanded to move, getting going: not held
         pose = (float(truth.x[i]), float(truth.y[i]), float(truth.yaw[i]))
         if can_go(pose, t):

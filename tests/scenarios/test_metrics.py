@@ -44,15 +44,28 @@ def scenario(**extra: Any) -> Any:
 
 
 def record(
-    tmp: Path, commands: CommandLog | None = None, goal_time: float | None = None
+    tmp: Path,
+    commands: CommandLog | None = None,
+    goal_time: float | None = None,
+    enable_time: float = 0.0,
 ) -> RunRecord:
     return RunRecord(
-        "synthetic", 0, 1, "lockstep", tmp, commands or CommandLog(), 0.0, goal_time=goal_time
+        "synthetic",
+        0,
+        1,
+        "lockstep",
+        tmp,
+        commands or CommandLog(),
+        enable_time,
+        goal_time=goal_time,
     )
 
 
-def compute(sc: Any, tmp: Path, commands: CommandLog | None = None) -> dict[str, Any]:
-    return run_metrics(sc, runtime_config(sc), build_world(sc), record(tmp, commands))
+def compute(
+    sc: Any, tmp: Path, commands: CommandLog | None = None, enable_time: float = 0.0
+) -> dict[str, Any]:
+    rec = record(tmp, commands, enable_time=enable_time)
+    return run_metrics(sc, runtime_config(sc), build_world(sc), rec)
 
 
 def test_error_metrics_of_a_sinusoidal_weave(tmp_path: Path) -> None:
@@ -213,3 +226,28 @@ def test_moving_fraction_counts_the_time_after_the_start_and_fails_min_moving(
     assert any(w.startswith("moving_fraction") for w in check_expect(sc, m))
     lenient = scenario(run={"settle": 0.0, "enable_at": 1.0}, expect={"min_moving": 0.6})
     assert not any(w.startswith("moving_fraction") for w in check_expect(lenient, m))
+
+
+def test_the_wait_for_the_first_command_after_enable_is_not_stuck(tmp_path: Path) -> None:
+    # Autonomy starts at 0.5 s; the brake before it is still the last command until the
+    # first scan's command at 0.56 s; the car stands until it gets going at 0.6 s.
+    t = np.arange(0.0, 4.0, 0.02)
+    v = np.where(t < 0.6, 0.0, 1.0)
+    x = np.concatenate([[0.0], np.cumsum(v[:-1] * 0.02)])
+    write_truth(tmp_path, t, x, np.zeros_like(t), np.zeros_like(t), v)
+    cmd = CommandLog()
+    for tc in np.arange(0.02, 0.5, 0.04):
+        cmd.add(float(tc), "brake", 0.0, 0.0)
+    for tc in np.arange(0.56, 4.0, 0.04):
+        cmd.add(float(tc), "rpm", 1.0, 0.0)
+    assert compute(scenario(), tmp_path, cmd, enable_time=0.5)["stuck_s"] == 0.0
+    # A controller that answers the start with zeros for half a second: that stand is stuck.
+    v = np.where(t < 1.0, 0.0, 1.0)
+    x = np.concatenate([[0.0], np.cumsum(v[:-1] * 0.02)])
+    write_truth(tmp_path, t, x, np.zeros_like(t), np.zeros_like(t), v)
+    cmd = CommandLog()
+    for tc in np.arange(0.02, 4.0, 0.04):
+        cmd.add(float(tc), "brake" if tc < 0.5 else "rpm", 0.0 if tc < 0.96 else 1.0, 0.0)
+    assert compute(scenario(), tmp_path, cmd, enable_time=0.5)["stuck_s"] == pytest.approx(
+        0.5, abs=0.15
+    )
