@@ -66,7 +66,12 @@ def test_pcap_replay_runs_the_stack_and_writes_the_report(
     assert summary["mode"] == "clock"
     assert summary["packets"] > 1000 and summary["scans"] > 100
     assert summary["follower_scans"] > 20 and summary["safety_scans"] > 20
-    assert summary["estimates"] > 0 and summary["commands"] > summary["follower_scans"]
+    # The capture's nearest walls lie behind the sensor (the fitted lines' nearest points
+    # 98 deg behind the right side's perpendicular, 74 deg behind the left's): neither is a
+    # wall beside (control.follower.alongside), so the follower drives on by the road ahead
+    # with no distance estimate, and navigation commands the car.
+    assert summary["estimates"] == 0 and summary["commands"] > summary["follower_scans"]
+    assert "navigation" in printed.split("commands:")[1].splitlines()[0]
     for name in ("error.png", "commands.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     rows = (out / "outputs.csv").read_text().splitlines()
