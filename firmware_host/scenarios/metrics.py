@@ -31,7 +31,8 @@ Names (exactly these keys in ``summary.json``; see ``docs/scenarios.md``):
   within the stop distance (truth) to the zero command that stopped the car (negative
   when it stopped earlier); None when no obstacle ever entered the path.
 - ``stuck_s``: time after autonomy starts that the car stands, commanded to (a zero
-  command sent since autonomy started; not in a collision), although some steering within its lock gives a free path
+  sent from one scan period after autonomy starts, when the first scan's answer is due;
+  not in a collision), although some steering within its lock gives a free path
   ahead: the same test as a false stop's (the footprint swept over the car's U-turn
   length). A run that never leaves the start counts here, not as a run with no false
   stops; a car boxed in (a dead end) does not.
@@ -72,7 +73,7 @@ from firmware_host.metrics import (
 )
 from firmware_host.scenarios.record import RunRecord
 from firmware_host.scenarios.schema import Scenario
-from firmware_host.scenarios.setup import goal_reached
+from firmware_host.scenarios.setup import goal_reached, lidar_rpm
 
 #: Metric names, in report order. Numbers (or None); ``reached_goal`` is a bool per trial.
 METRIC_NAMES: tuple[str, ...] = (
@@ -209,6 +210,9 @@ def run_metrics(scenario: Scenario, cfg: Config, world: World, record: RunRecord
         goal_t = float(truth.t[inside[0]]) if inside else None
 
     stuck = 0.0
+    # Until one scan period after autonomy starts, the zero the output loop still sends is
+    # the wait for the first scan's command, not the controllers holding the car.
+    answered = record.enable_time + 60.0 / lidar_rpm(scenario)
     standing = after & (truth.speed < MOVING_SPEED) & ~truth.collided
     next_t = -math.inf
     for k in np.flatnonzero(standing):
@@ -218,8 +222,8 @@ def run_metrics(scenario: Scenario, cfg: Config, world: World, record: RunRecord
             continue
         next_t = t + CLEARANCE_EVERY
         j = int(np.searchsorted(cmd_t, t, side="right")) - 1
-        if j < 0 or cmd_t[j] < record.enable_time:
-            continue  # no command since autonomy started yet (the first is a scan away)
+        if j < 0 or cmd_t[j] < answered:
+            continue  # the controllers' first answer is a scan away: not yet a hold
         if cmd_v[j] != 0.0:
             continue  # commanded to move, getting going: not held
         pose = (float(truth.x[i]), float(truth.y[i]), float(truth.yaw[i]))

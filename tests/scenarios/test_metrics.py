@@ -229,19 +229,19 @@ def test_moving_fraction_counts_the_time_after_the_start_and_fails_min_moving(
 
 
 def test_the_wait_for_the_first_command_after_enable_is_not_stuck(tmp_path: Path) -> None:
-    # Autonomy starts at 0.5 s; the brake before it is still the last command until the
-    # first scan's command at 0.56 s; the car stands until it gets going at 0.6 s.
+    # Autonomy starts at 0.5 s; the output loop's brake goes on until the first scan's
+    # command at 0.56 s (a 10 Hz scan: due by 0.6 s); the car gets going at 0.6 s.
     t = np.arange(0.0, 4.0, 0.02)
     v = np.where(t < 0.6, 0.0, 1.0)
     x = np.concatenate([[0.0], np.cumsum(v[:-1] * 0.02)])
     write_truth(tmp_path, t, x, np.zeros_like(t), np.zeros_like(t), v)
     cmd = CommandLog()
-    for tc in np.arange(0.02, 0.5, 0.04):
+    for tc in np.arange(0.02, 0.56, 0.02):  # the output loop's zero, also after 0.5
         cmd.add(float(tc), "brake", 0.0, 0.0)
     for tc in np.arange(0.56, 4.0, 0.04):
         cmd.add(float(tc), "rpm", 1.0, 0.0)
     assert compute(scenario(), tmp_path, cmd, enable_time=0.5)["stuck_s"] == 0.0
-    # A controller that answers the start with zeros for half a second: that stand is stuck.
+    # A controller that answers with zeros until 1 s: from its first answer, a stand.
     v = np.where(t < 1.0, 0.0, 1.0)
     x = np.concatenate([[0.0], np.cumsum(v[:-1] * 0.02)])
     write_truth(tmp_path, t, x, np.zeros_like(t), np.zeros_like(t), v)
@@ -249,5 +249,5 @@ def test_the_wait_for_the_first_command_after_enable_is_not_stuck(tmp_path: Path
     for tc in np.arange(0.02, 4.0, 0.04):
         cmd.add(float(tc), "brake" if tc < 0.5 else "rpm", 0.0 if tc < 0.96 else 1.0, 0.0)
     assert compute(scenario(), tmp_path, cmd, enable_time=0.5)["stuck_s"] == pytest.approx(
-        0.5, abs=0.15
+        0.4, abs=0.15
     )
