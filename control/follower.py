@@ -524,7 +524,6 @@ class WallFollower:
         theta = math.radians(p.approach_deg)
         if line is not None:
             err = line.error(p.distance)
-            theta = math.radians(p.approach_deg)
             if p.approach_max_deg > p.approach_deg:
                 # The steepest approach that the road ahead has room for: its level-out
                 # and the turn a wall ahead then asks for must fit before the set line
