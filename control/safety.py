@@ -86,6 +86,7 @@ from control.scan_filter import FilterParams, extract_points, front_cone_angles
 from control.wall_fit import WallLine
 
 BoolArray = npt.NDArray[np.bool_]
+IntArray = npt.NDArray[np.int64]
 _EMPTY = np.zeros(0, dtype=np.float64)
 STANDING = 0.05  # m/s; below this the car stands, and scans compare for motion
 SPEED_POLICIES: tuple[str, ...] = ("max", "measured")
@@ -538,6 +539,53 @@ def _carry(
     return out
 
 
+# Movers are culled by a box a little wider than the radius: a superset of those within
+# it whatever the rounding of the differences, so the result is the full matrix's.
+_BOX_SLACK = 1e-6
+
+
+def _nearest_within(
+    x: FloatArray, y: FloatArray, movers: FloatArray, radius: float
+) -> tuple[BoolArray, IntArray]:
+    """For each point, whether a mover lies within ``radius`` of it, and the first nearest
+    such mover's index (meaningful only where one does).
+
+    The same as the full (points x movers) distance matrix's ``min <= radius`` and
+    ``argmin``, computed on the movers within the points' bounding box widened by
+    ``radius``: any mover within ``radius`` of a point (and so every tie for its
+    nearest) lies in that box, and the box keeps the movers' order.
+    """
+    hit: BoolArray = np.zeros(x.size, dtype=bool)
+    nearest: IntArray = np.zeros(x.size, dtype=np.int64)
+    if x.size == 0 or movers.size == 0:
+        return hit, nearest
+    reach = radius + _BOX_SLACK
+    mx, my = movers[:, 0], movers[:, 1]
+    cand = np.flatnonzero(
+        (mx >= x.min() - reach)
+        & (mx <= x.max() + reach)
+        & (my >= y.min() - reach)
+        & (my <= y.max() + reach)
+    )
+    if cand.size == 0:
+        return hit, nearest
+    cx, cy = mx[cand], my[cand]
+    # Only the points within the candidates' box can have one within ``radius``.
+    rows = np.flatnonzero(
+        (x >= cx.min() - reach)
+        & (x <= cx.max() + reach)
+        & (y >= cy.min() - reach)
+        & (y <= cy.max() + reach)
+    )
+    if rows.size == 0:
+        return hit, nearest
+    d = np.hypot(x[rows, None] - cx[None, :], y[rows, None] - cy[None, :])
+    k = d.argmin(axis=1)
+    hit[rows] = d[np.arange(rows.size), k] <= radius
+    nearest[rows] = cand[k]
+    return hit, nearest
+
+
 def _stamped(x: FloatArray, y: FloatArray, stamp: float) -> FloatArray:
     out: FloatArray = np.column_stack((x, y, np.full(x.size, stamp)))
     return out
@@ -844,10 +892,10 @@ class SafetyController:
         if movers.size and x.size:
             # Follow a mover while it is seen: compact points next to one are it, now. They
             # keep its stamp, so a thing that stays out of the path is forgotten in time.
-            d = np.hypot(x[:, None] - movers[None, :, 0], y[:, None] - movers[None, :, 1])
-            nearest = d.argmin(axis=1)
-            near = compact & (d[np.arange(x.size), nearest] <= 0.5 * p.moving_margin)
-            follow = np.column_stack((x[near], y[near], movers[nearest[near], 2]))
+            rows = np.flatnonzero(compact)
+            hit, nearest = _nearest_within(x[rows], y[rows], movers, 0.5 * p.moving_margin)
+            near = rows[hit]
+            follow = np.column_stack((x[near], y[near], movers[nearest[hit], 2]))
             movers = np.vstack((movers, follow))
         if v > STANDING:
             self._history.clear()
@@ -868,10 +916,11 @@ class SafetyController:
         self._movers = movers
         if movers.size == 0 or x.size == 0:
             return np.zeros(x.shape, dtype=bool)
-        d = np.hypot(x[:, None] - movers[None, :, 0], y[:, None] - movers[None, :, 1])
         # Only what is ahead: something moving beside the car's flank is not on a path the
         # car can avoid by stopping.
-        out: BoolArray = (d.min(axis=1) <= p.moving_margin) & (x > bumper_x(p))
+        out: BoolArray = x > bumper_x(p)
+        rows = np.flatnonzero(out)
+        out[rows] = _nearest_within(x[rows], y[rows], movers, p.moving_margin)[0]
         return out
 
     def _suspect(self, x: FloatArray, y: FloatArray, sel: BoolArray, stamp: float) -> None:
