@@ -62,7 +62,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from control.messages import FloatArray, LaserScan
-from control.scan_filter import BoolArray, FilterParams, Side, extract_points, running_median
+from control.scan_filter import (
+    BoolArray,
+    FilterParams,
+    Side,
+    extract_points,
+    median,
+    running_median,
+)
 from control.wall_fit import WallLine
 
 _EMPTY = np.zeros(0, dtype=np.float64)
@@ -129,6 +136,21 @@ def _chord(
     return ax + t * (bx - ax), ay + t * (by - ay)
 
 
+# numpy's hypot and math.hypot may round one ulp apart; a comparison this near its limit
+# is judged with math.hypot, so that the result is the scalar code's exactly.
+_HYPOT_EDGE = 1e-12
+
+
+def _hypot_le(dx: FloatArray, dy: FloatArray, limit: float) -> BoolArray:
+    """``math.hypot(dx[i], dy[i]) <= limit`` for every ``i``."""
+    d = np.hypot(dx, dy)
+    out: BoolArray = d <= limit
+    edge = np.flatnonzero(np.abs(d - limit) <= _HYPOT_EDGE * max(abs(limit), 1.0))
+    for i in edge.tolist():
+        out[i] = math.hypot(float(dx[i]), float(dy[i])) <= limit
+    return out
+
+
 def _tangent_start(x: FloatArray, y: FloatArray, k: int, back: float, jump: BoolArray) -> int:
     """The index ``a <= k`` about ``back`` m of continuous chain before ``k`` (``k`` if none)."""
     a = k
@@ -190,37 +212,46 @@ def _steps(x: FloatArray, y: FloatArray, r: FloatArray, th: FloatArray, p: RoadP
     step = np.hypot(np.diff(x), np.diff(y))
     dth = np.abs(np.diff(th))
     # Beams apart where points were left out (no return, out of view) are a step too.
-    beam = float(np.median(dth)) if dth.size else 0.0
+    beam = median(dth) if dth.size else 0.0
     spacing = np.maximum(r[:-1], r[1:]) * np.minimum(dth, 3.0 * beam)
     jump: BoolArray = step > p.jump + 2.0 * spacing
     return jump
 
 
 def followed_side(
-    x: FloatArray, y: FloatArray, r: FloatArray, th: FloatArray, p: RoadParams
+    x: FloatArray,
+    y: FloatArray,
+    r: FloatArray,
+    th: FloatArray,
+    p: RoadParams,
+    jump: BoolArray | None = None,
 ) -> BoolArray:
     """The points of the chain's pieces (between steps) that reach the followed side of the
     car's centreline: the followed wall, and a wall ahead joined to it (an inside corner)
     however far across it runs, up to where the piece turns back toward the car. A piece
     wholly across the centreline (the opposite wall of a corridor, however near), or the
-    part of one that comes back toward the car across it, is not followed."""
+    part of one that comes back toward the car across it, is not followed. ``jump``:
+    ``_steps`` of the chain, when the caller has it."""
     n = x.size
     keep = np.zeros(n, dtype=bool)
     if n == 0:
         return keep
-    jump = _steps(x, y, r, th, p) if n > 1 else np.zeros(0, dtype=bool)
+    if jump is None:
+        jump = _steps(x, y, r, th, p) if n > 1 else np.zeros(0, dtype=bool)
     on_side = p.sigma * y >= 0.0
     cuts = np.flatnonzero(jump) + 1
-    for a, e in zip(np.concatenate([[0], cuts]), np.concatenate([cuts, [n]]), strict=True):
-        a, e = int(a), int(e)
-        side = np.flatnonzero(on_side[a:e])
-        if side.size == 0:
-            continue  # wholly across the centreline: the opposite wall
+    starts = np.concatenate([[0], cuts])
+    # Each piece's last point on the followed side (-1: none, wholly across the
+    # centreline: the opposite wall).
+    lasts = np.maximum.reduceat(np.where(on_side, np.arange(n), -1), starts)
+    ends = np.concatenate([cuts, [n]])
+    for a, e, last in zip(starts.tolist(), ends.tolist(), lasts.tolist(), strict=True):
+        if last < 0:
+            continue
         keep[a:e] = True
         # Past the last point on the followed side the piece runs across the front; where
         # it comes back toward the car (an opposite wall joined to the wall ahead at a
         # far corner) it is the opposite side's wall again.
-        last = a + int(side[-1])
         ax, ay = x[last:e], y[last:e]
         top = np.maximum.accumulate(ax)
         at_top = np.maximum.accumulate(np.where(ax >= top, np.arange(ax.size), 0))
@@ -233,39 +264,51 @@ def followed_side(
 
 
 def free_standing(
-    x: FloatArray, y: FloatArray, r: FloatArray, th: FloatArray, p: RoadParams
+    x: FloatArray,
+    y: FloatArray,
+    r: FloatArray,
+    th: FloatArray,
+    p: RoadParams,
+    jump: BoolArray | None = None,
 ) -> BoolArray:
     """The points of pieces of the chain that stand free in front of what is behind them:
     shorter than ``object_size`` and nearer than the chain on both sides (a person, a post,
-    a bin). They are obstacles, not the wall to follow."""
+    a bin). They are obstacles, not the wall to follow. ``jump``: ``_steps`` of the chain,
+    when the caller has it."""
     n = x.size
     out = np.zeros(n, dtype=bool)
     if n < 3:
         return out
-    jump = _steps(x, y, r, th, p)
+    if jump is None:
+        jump = _steps(x, y, r, th, p)
     cuts = np.flatnonzero(jump)
-    starts = np.concatenate([[0], cuts + 1])
-    ends = np.concatenate([cuts + 1, [n]])  # exclusive
-    for a, e in zip(starts, ends, strict=True):
-        a, e = int(a), int(e)
-        if a == 0 or e == n:
-            continue  # a piece at the chain's end may be the wall itself
-        if math.hypot(x[e - 1] - x[a], y[e - 1] - y[a]) > p.object_size:
-            continue
-        if r[a - 1] > r[a] + p.jump and r[e] > r[e - 1] + p.jump:
-            out[a:e] = True
-    return out
+    if cuts.size < 2:
+        return out  # every piece is at the chain's end: it may be the wall itself
+    # The pieces between the chain's ends: [a, e) each, all judged at once.
+    a, e = cuts[:-1] + 1, cuts[1:] + 1
+    small = _hypot_le(x[e - 1] - x[a], y[e - 1] - y[a], p.object_size)
+    free = small & (r[a - 1] > r[a] + p.jump) & (r[e] > r[e - 1] + p.jump)
+    piece = np.concatenate([[0], np.cumsum(jump)])
+    chosen: BoolArray = np.concatenate([[False], free, [False]])
+    loose: BoolArray = chosen[piece]
+    return loose
 
 
 def _bridge(
-    x: FloatArray, y: FloatArray, r: FloatArray, th: FloatArray, p: RoadParams
+    x: FloatArray,
+    y: FloatArray,
+    r: FloatArray,
+    th: FloatArray,
+    p: RoadParams,
+    jump: BoolArray | None = None,
 ) -> tuple[FloatArray, FloatArray, BoolArray, int]:
     """The chain with its gaps closed, in chain order, and ``cut[i]``: a step (not bridged)
-    follows point ``i`` of it."""
+    follows point ``i`` of it. ``jump``: ``_steps`` of the chain, when the caller has it."""
     n = x.size
     if n < 2:
         return x, y, np.zeros(n, dtype=bool), 0
-    jump = _steps(x, y, r, th, p)
+    if jump is None:
+        jump = _steps(x, y, r, th, p)
     cut = np.concatenate([jump, [False]])
     if n < 3 or not np.any(jump):
         return x, y, cut, 0
@@ -385,12 +428,17 @@ def boundary(
     # Free-standing objects (a person, a post, a bottle) are not road: the road is built
     # from wall structure only, and what stands in the lane is the safety controller's to
     # judge (it stops or slows the car). The gap an object leaves is bridged like a hole.
-    loose = near[free_standing(x[near], y[near], r[near], th[near], p)]
+    # The chain's steps are the same for each stage while it drops no point.
+    jump = _steps(x[near], y[near], r[near], th[near], p) if near.size > 1 else None
+    loose = near[free_standing(x[near], y[near], r[near], th[near], p, jump)]
     solid = np.ones(r.size, dtype=bool)
     solid[loose] = False
-    near = near[solid[near]]
-    near = near[followed_side(x[near], y[near], r[near], th[near], p)]
-    bx, by, cut, bridged = _bridge(x[near], y[near], r[near], th[near], p)
+    if loose.size:
+        near, jump = near[solid[near]], None
+    side = followed_side(x[near], y[near], r[near], th[near], p, jump)
+    if not side.all():
+        near, jump = near[side], None
+    bx, by, cut, bridged = _bridge(x[near], y[near], r[near], th[near], p, jump)
     wall = followed_pieces(bx, by, cut, p, route)
     bx, by = bx[wall], by[wall]
     # Distances only need the points a few cm apart (the bins are 4 mm apart at 1 m).
@@ -433,18 +481,18 @@ def close_holes(angles: FloatArray, ranges: FloatArray, bridge_length: float) ->
     # A run's end is the first end after its start; a run to the last bin has none.
     nxt = np.searchsorted(ends, starts, side="right")
     has = nxt < ends.size
-    r, th_all = ranges.tolist(), angles.tolist()
-    bridged: list[tuple[int, int, float, float, float, float, float]] = []
-    for a, e in zip(starts[has].tolist(), ends[nxt[has]].tolist(), strict=True):
-        i, j = a - 1, e  # the returns on either side
-        xi, yi = r[i] * math.cos(th_all[i]), r[i] * math.sin(th_all[i])
-        xj, yj = r[j] * math.cos(th_all[j]), r[j] * math.sin(th_all[j])
-        if math.hypot(xj - xi, yj - yi) <= bridge_length:
-            bridged.append((i, j, xi, yi, xj - xi, yj - yi, min(r[i], r[j])))
-    if not bridged:
+    # The returns on either side of each run, and the chord between them.
+    i_all, j_all = starts[has] - 1, ends[nxt[has]]
+    ri, rj = ranges[i_all], ranges[j_all]
+    ti, tj = angles[i_all], angles[j_all]
+    xi_all, yi_all = ri * np.cos(ti), ri * np.sin(ti)
+    ex_all, ey_all = rj * np.cos(tj) - xi_all, rj * np.sin(tj) - yi_all
+    ok = _hypot_le(ex_all, ey_all, bridge_length)
+    if not ok.any():
         return out
     # Every bridged run's bins at once, each with its run's chord.
-    i0, j0, xi_r, yi_r, ex_r, ey_r, near = (np.array(c) for c in zip(*bridged, strict=True))
+    i0, j0, xi_r, yi_r = i_all[ok], j_all[ok], xi_all[ok], yi_all[ok]
+    ex_r, ey_r, near = ex_all[ok], ey_all[ok], np.minimum(ri, rj)[ok]
     count = j0 - i0 - 1
     bins = np.repeat(i0 + 1 - (np.cumsum(count) - count), count) + np.arange(int(count.sum()))
     th = angles[bins]

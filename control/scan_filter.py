@@ -173,8 +173,16 @@ def running_median(values: FloatArray, window: int) -> FloatArray:
     if h == 0 or values.size < 2:
         same: FloatArray = values.copy()
         return same
-    padded = np.pad(values, h, mode="reflect" if values.size > h else "edge")
-    windows = np.lib.stride_tricks.sliding_window_view(padded, 2 * h + 1)
+    if values.size > h:
+        # np.pad's "reflect" (the ends mirrored about the first and last value), without
+        # its general-purpose overhead: this runs on every sector of every scan.
+        padded = np.concatenate((values[h:0:-1], values, values[-2 : -h - 2 : -1]))
+    else:
+        padded = np.pad(values, h, mode="edge")
+    step = padded.strides[0]
+    windows = np.lib.stride_tricks.as_strided(
+        padded, (values.size, 2 * h + 1), (step, step), writeable=False
+    )
     if padded.dtype.kind != "f" or np.isnan(padded).any():
         # np.median's own rules: a NaN in a window gives NaN, integers give floats.
         with_nan: FloatArray = np.median(windows, axis=1)
@@ -185,6 +193,19 @@ def running_median(values: FloatArray, window: int) -> FloatArray:
     return med
 
 
+def median(values: FloatArray) -> float:
+    """``float(np.median(values))`` without its general-purpose overhead (the same value:
+    the middle order statistic, or the mean of the two middle ones)."""
+    n = values.size
+    if n == 0 or np.isnan(values).any():
+        return float(np.median(values))  # its own rules: nan, and a warning when empty
+    k = n // 2
+    if n % 2:
+        return float(np.partition(values, k)[k])
+    part = np.partition(values, (k - 1, k))
+    return float((part[k - 1] + part[k]) / 2.0)
+
+
 def mad_inliers(ranges: FloatArray, k: float, floor: float, window: int = 11) -> BoolArray:
     """Ranges within ``k * max(MAD, floor)`` of the running median of their ``window``
     neighbours (bin order), MAD the median of those deviations; all True when
@@ -192,10 +213,10 @@ def mad_inliers(ranges: FloatArray, k: float, floor: float, window: int = 11) ->
     if k <= 0.0 or ranges.size == 0:
         return np.ones(ranges.size, dtype=bool)
     if window <= 1:  # the sector's median range (the original rule)
-        dev = np.abs(ranges - float(np.median(ranges)))
+        dev = np.abs(ranges - median(ranges))
     else:
         dev = np.abs(ranges - running_median(ranges, window))
-    mad = max(float(np.median(dev)), floor)
+    mad = max(median(dev), floor)
     keep: BoolArray = dev <= k * mad
     return keep
 
