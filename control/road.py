@@ -151,8 +151,16 @@ def _hypot_le(dx: FloatArray, dy: FloatArray, limit: float) -> BoolArray:
     return out
 
 
-def _tangent_start(x: FloatArray, y: FloatArray, k: int, back: float, jump: BoolArray) -> int:
-    """The index ``a <= k`` about ``back`` m of continuous chain before ``k`` (``k`` if none)."""
+def _tangent_start(
+    x: FloatArray | list[float],
+    y: FloatArray | list[float],
+    k: int,
+    back: float,
+    jump: BoolArray | list[bool],
+) -> int:
+    """The index ``a <= k`` about ``back`` m of continuous chain before ``k`` (``k`` if none).
+
+    Lists give the same index as arrays, faster (Python floats, not numpy scalars)."""
     a = k
     run = 0.0
     while a > 0 and not jump[a - 1] and run < back:
@@ -167,11 +175,12 @@ def _bridge_forward(
     """Gaps ``(k, j)`` to close, found from the jamb before each step in chain order."""
     out: list[tuple[int, int]] = []
     done = -1  # the chain up to here is already bridged
-    for k in (int(i) for i in np.flatnonzero(jump)):
+    xl, yl, jl = x.tolist(), y.tolist(), jump.tolist()
+    for k in np.flatnonzero(jump).tolist():
         if k < done:
             continue
-        a = _tangent_start(x, y, k, 0.3, jump)
-        tx, ty = x[k] - x[a], y[k] - y[a]
+        a = _tangent_start(xl, yl, k, 0.3, jl)
+        tx, ty = xl[k] - xl[a], yl[k] - yl[a]
         norm = math.hypot(tx, ty)
         if norm < 0.05:
             continue
@@ -606,9 +615,15 @@ def goal(
     nf = np.abs(rf - rho) < reach
     ra = np.hypot(b.ax, b.ay)
     na = np.abs(ra - rho) < p.clearance
-    cf = _min_distance(cx, cy, b.x[nf], b.y[nf])
-    ca = _min_distance(cx, cy, b.ax[na], b.ay[na])
+    # Distances only where they are read: the returns' where the bearing is visible, the
+    # boundary's where there is room (elsewhere inf, never read).
+    ca = np.full(phi.size, np.inf)
+    seen = np.flatnonzero(vis)
+    ca[seen] = _min_distance(cx[seen], cy[seen], b.ax[na], b.ay[na])
     room = vis & (ca >= p.clearance)
+    cf = np.full(phi.size, np.inf)
+    free = np.flatnonzero(room)
+    cf[free] = _min_distance(cx[free], cy[free], b.x[nf], b.y[nf])
     ok = room & (cf >= p.distance)
     first = np.flatnonzero(ok)
     if first.size == 0:

@@ -493,16 +493,12 @@ def compact_objects(x: FloatArray, y: FloatArray, filled: BoolArray | None = Non
     # A filled point never joins a measured one into an object.
     cut |= held[1:] != held[:-1]
     label = np.concatenate(([0], np.cumsum(cut)))
-    k = int(label[-1]) + 1
-    lo_x, hi_x = np.full(k, np.inf), np.full(k, -np.inf)
-    lo_y, hi_y = np.full(k, np.inf), np.full(k, -np.inf)
-    np.minimum.at(lo_x, label, x)
-    np.maximum.at(hi_x, label, x)
-    np.minimum.at(lo_y, label, y)
-    np.maximum.at(hi_y, label, y)
+    first = np.concatenate(([0], np.flatnonzero(cut) + 1))  # each object's first point
+    # Objects are runs of consecutive points: each one's extent is a reduction over its run.
+    lo_x, hi_x = np.minimum.reduceat(x, first), np.maximum.reduceat(x, first)
+    lo_y, hi_y = np.minimum.reduceat(y, first), np.maximum.reduceat(y, first)
     size = np.hypot(hi_x - lo_x, hi_y - lo_y)
     small = (size <= COMPACT_SIZE) & (size >= PERSON_SIZE)
-    first = np.concatenate(([0], np.flatnonzero(cut) + 1))  # each object's first point
     last = np.concatenate((first[1:] - 1, [n - 1]))
     before = np.where(first > 0, r[np.maximum(first - 1, 0)], np.inf)
     after = np.where(last < n - 1, r[np.minimum(last + 1, n - 1)], np.inf)

@@ -68,6 +68,7 @@ from typing import Literal
 import numpy as np
 
 from control.messages import FloatArray
+from control.scan_filter import median
 
 FitMethod = Literal["lsq", "huber", "ransac"]
 FIT_METHODS: tuple[str, ...] = ("lsq", "huber", "ransac")
@@ -155,7 +156,7 @@ def _huber(x: FloatArray, y: FloatArray, p: FitParams) -> tuple[float, float, fl
     w = np.ones(x.size, dtype=np.float64)
     for _ in range(p.huber_iterations):
         r = np.abs(nx * x + ny * y - c)
-        scale = max(1.4826 * float(np.median(r)), p.min_scale)
+        scale = max(1.4826 * median(r), p.min_scale)
         delta = p.huber_k * scale
         w_new = np.minimum(1.0, delta / np.maximum(r, 1e-12))
         nx2, ny2, c2 = _tls(x, y, w_new)

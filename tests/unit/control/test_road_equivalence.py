@@ -8,8 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from control.road import RoadParams, _hypot_le, _steps, followed_side, free_standing
-from control.scan_filter import FilterParams, extract_points, median, running_median
+from control import road
+from control.road import Boundary, RoadParams, _hypot_le, _steps, followed_side, free_standing
+from control.scan_filter import FilterParams, extract_points, running_median
 
 from .synth import Segment, make_scan
 
@@ -146,10 +147,93 @@ def test_hypot_le_is_math_hypot_at_the_limit() -> None:
             assert bool(got[0]) == (math.hypot(dx[i], dy[i]) <= limit)
 
 
-@pytest.mark.parametrize("n", [1, 2, 3, 4, 5, 100, 101])
-def test_median_is_numpys(n: int) -> None:
-    rng = np.random.default_rng(n)
-    for _ in range(50):
-        v = rng.choice(rng.uniform(0.0, 1e-2, 7), n)  # ties
-        assert median(v) == float(np.median(v))
-    assert math.isnan(median(np.array([1.0, np.nan, 2.0])))
+def reference_goal(
+    b: Boundary,
+    rho: float,
+    p: RoadParams,
+    beside: tuple[float, float, float, float] | None = None,
+    *,
+    widest: bool = False,
+) -> tuple[float, float] | None:
+    """``road.goal`` as it was: both distance matrices over every candidate."""
+    sigma = p.sigma
+    step = math.radians(p.step_deg)
+    k = math.ceil(math.pi / step)
+    phi = sigma * (0.5 * math.pi - step * np.arange(k + 1, dtype=np.float64))
+    cx, cy = rho * np.cos(phi), rho * np.sin(phi)
+    # Only bearings in the sector: the scan's bins beyond it (the parallax margin) are
+    # partly empty because the sector closed before the sensor saw them.
+    vis = road._visible(b, phi, rho) & (phi >= b.lo) & (phi <= b.hi)
+    if beside is not None:
+        # Never behind the wall seen beside the car (``nx, ny, c`` up to ``x_max`` ahead):
+        # a stretch of it the scan missed (lost packets, returns nearer than the sensor's
+        # minimum range) is not a way through.
+        nx, ny, c, x_max = beside
+        vis &= ~((cx <= x_max) & (nx * cx + ny * cy > c))
+    # Only points in the annulus within the clearances of the circle can be too near.
+    reach = max(p.distance, p.clearance)
+    rf = np.hypot(b.x, b.y)
+    nf = np.abs(rf - rho) < reach
+    ra = np.hypot(b.ax, b.ay)
+    na = np.abs(ra - rho) < p.clearance
+    cf = road._min_distance(cx, cy, b.x[nf], b.y[nf])
+    ca = road._min_distance(cx, cy, b.ax[na], b.ay[na])
+    room = vis & (ca >= p.clearance)
+    ok = room & (cf >= p.distance)
+    first = np.flatnonzero(ok)
+    if first.size == 0:
+        if not widest or not room.any():
+            return None
+        # Nowhere on the circle is ``distance`` from the followed boundary (a space
+        # narrower than that): the middle of the free space, the point farthest from
+        # every return.
+        best = int(np.argmax(np.where(room, ca, -np.inf)))
+        return rho * math.cos(phi[best]), rho * math.sin(phi[best])
+    i = int(first[0])
+    if i == 0:
+        # The circle starts on the car's side of the path (headed toward the followed
+        # wall, the circle's abeam point is short of the path). Where the sweep then
+        # crosses the followed boundary's zone and comes out of it again, the circle
+        # crossed the path twice: the first crossing is behind along the path (steering
+        # for it turns the car across the path at full lock), the second is the way on.
+        # With no such crossing (round the end of a wall) the free start stands.
+        zone = room & (cf < p.distance)
+        past = np.flatnonzero(zone)
+        if past.size:
+            later = first[first > past[0]]
+            if later.size:
+                i = int(later[0])
+    a = phi[i]
+    if i > 0 and vis[i - 1] and ca[i - 1] >= p.clearance and math.isfinite(cf[i]):
+        c0, c1 = float(cf[i - 1]), float(cf[i])
+        if c1 > c0:
+            t = (p.distance - c0) / (c1 - c0)
+            a = phi[i - 1] + min(max(t, 0.0), 1.0) * (phi[i] - phi[i - 1])
+    return rho * math.cos(a), rho * math.sin(a)
+
+
+def _boundaries(seed: int, count: int) -> list[tuple[Boundary, RoadParams]]:
+    rng = np.random.default_rng(seed)
+    fp = FilterParams()
+    out = []
+    for k in range(count):
+        scan = make_scan(_world(rng), noise=float(rng.uniform(0.0, 0.03)), seed=seed * 1000 + k)
+        for side in ("left", "right"):
+            p = RoadParams(side=side, distance=float(rng.choice([0.5, 1.0])))
+            lo, hi = (-2.36, 1.05) if side == "right" else (-1.05, 2.36)
+            out.append((road.boundary(scan, lo, hi, p, fp), p))
+    return out
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_goal_matches_every_candidate_version(seed: int) -> None:
+    found = missed = 0
+    for b, p in _boundaries(seed, 15):
+        for rho in (0.75, 1.5, 2.25, 3.0):
+            for beside in (None, (0.0, -p.sigma, 0.8, 0.5)):
+                for widest in (False, True):
+                    want = reference_goal(b, rho, p, beside, widest=widest)
+                    assert road.goal(b, rho, p, beside, widest=widest) == want
+                    found += want is not None
+                    missed += want is None
+    assert found and missed  # both outcomes were exercised

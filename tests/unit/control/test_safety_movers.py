@@ -136,3 +136,60 @@ def test_track_motion_matches_full_matrices(seed: int) -> None:
         flagged += int(np.count_nonzero(got))
         followed += int(new._movers.shape[0])
     assert flagged and followed  # the case exercises both searches
+
+
+def reference_compact_objects(
+    x: FloatArray, y: FloatArray, filled: BoolArray | None = None
+) -> BoolArray:
+    """``compact_objects`` as it was: the objects' extents by scattered ``ufunc.at``."""
+    n = x.size
+    out: BoolArray = np.zeros(n, dtype=bool)
+    if n == 0:
+        return out
+    held = np.zeros(n, dtype=bool) if filled is None else np.asarray(filled, dtype=bool)
+    r = np.hypot(x, y)
+    step = np.hypot(np.diff(x), np.diff(y))
+    cut = step > safety.OBJECT_GAP + safety.OBJECT_GAP_RATE * np.minimum(r[1:], r[:-1])
+    cut |= held[1:] != held[:-1]
+    label = np.concatenate(([0], np.cumsum(cut)))
+    k = int(label[-1]) + 1
+    lo_x, hi_x = np.full(k, np.inf), np.full(k, -np.inf)
+    lo_y, hi_y = np.full(k, np.inf), np.full(k, -np.inf)
+    np.minimum.at(lo_x, label, x)
+    np.maximum.at(hi_x, label, x)
+    np.minimum.at(lo_y, label, y)
+    np.maximum.at(hi_y, label, y)
+    size = np.hypot(hi_x - lo_x, hi_y - lo_y)
+    small = (size <= safety.COMPACT_SIZE) & (size >= safety.PERSON_SIZE)
+    first = np.concatenate(([0], np.flatnonzero(cut) + 1))
+    last = np.concatenate((first[1:] - 1, [n - 1]))
+    before = np.where(first > 0, r[np.maximum(first - 1, 0)], np.inf)
+    after = np.where(last < n - 1, r[np.minimum(last + 1, n - 1)], np.inf)
+    free = (before > r[first] + safety.OBJECT_GAP) & (after > r[last] + safety.OBJECT_GAP)
+    free &= ~held[first] & ~held[np.maximum(first - 1, 0)] & ~held[np.minimum(last + 1, n - 1)]
+    keep: BoolArray = small & free
+    measured = ~held
+    for j in np.flatnonzero(keep):
+        if safety._on_wall_line(x, y, r, int(first[j]), int(last[j]), measured):
+            keep[j] = False
+    result: BoolArray = keep[label]
+    return result
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_compact_objects_match_scattered_extents(seed: int) -> None:
+    # People-sized blobs in front of a wall, some points held from an earlier scan.
+    rng = np.random.default_rng(seed)
+    found = 0
+    for _ in range(20):
+        bearing = np.sort(rng.uniform(-1.2, 1.2, int(rng.integers(1, 500))))
+        r = np.full(bearing.size, 6.0) + rng.normal(0.0, 0.01, bearing.size)
+        for _ in range(int(rng.integers(0, 4))):
+            c, half = rng.uniform(-1.0, 1.0), rng.uniform(0.01, 0.15)
+            r[np.abs(bearing - c) < half] = rng.uniform(1.0, 4.0)
+        x, y = r * np.cos(bearing), r * np.sin(bearing)
+        filled = rng.random(bearing.size) < 0.05 if rng.random() < 0.5 else None
+        got = safety.compact_objects(x, y, filled)
+        np.testing.assert_array_equal(got, reference_compact_objects(x, y, filled))
+        found += int(np.count_nonzero(got))
+    assert found  # objects were found, not only rejected

@@ -13,6 +13,7 @@ from control.scan_filter import (
     extract_points,
     front_cone_angles,
     mad_inliers,
+    median,
     running_median,
     side_sector_angles,
     slice_sector,
@@ -194,3 +195,12 @@ def test_running_median_is_numpys_median_of_each_window(window: int, n: int) -> 
         got = running_median(v, window)
         assert got.dtype == ref.dtype
         np.testing.assert_array_equal(got, ref)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 5, 100, 101])
+def test_median_is_numpys(n: int) -> None:
+    rng = np.random.default_rng(n)
+    for _ in range(50):
+        v = rng.choice(rng.uniform(0.0, 1e-2, 7), n)  # ties
+        assert median(v) == float(np.median(v))
+    assert math.isnan(median(np.array([1.0, np.nan, 2.0])))
