@@ -46,6 +46,7 @@ Everything here is O(n) numpy on the bins of one scan.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Literal
@@ -138,11 +139,24 @@ def slice_sector(scan: LaserScan, lo: float, hi: float) -> tuple[FloatArray, Flo
 
 
 def _sector_mask(scan: LaserScan, lo: float, hi: float) -> tuple[BoolArray, FloatArray]:
-    """Which bins' centres lie in [lo, hi] (rad, any convention), and every bin's angle."""
+    """Which bins' centres lie in [lo, hi] (rad, any convention), and every bin's angle
+    (read-only: shared between the scans of one bin layout)."""
+    return _bin_layout_mask(
+        float(scan.angle_min), float(scan.angle_increment), int(scan.ranges.size), lo, hi
+    )
+
+
+@functools.lru_cache(maxsize=16)
+def _bin_layout_mask(
+    angle_min: float, angle_increment: float, n: int, lo: float, hi: float
+) -> tuple[BoolArray, FloatArray]:
+    # Every scan of a sector has the same bins: the mask is computed once per layout.
     centre = 0.5 * (lo + hi)
     half = 0.5 * (hi - lo) + 1e-9  # inclusive edges despite float round-off
-    angles = scan.angle_min + scan.angle_increment * np.arange(scan.ranges.size, dtype=np.float64)
+    angles = angle_min + angle_increment * np.arange(n, dtype=np.float64)
     mask: BoolArray = np.abs(_wrap(angles - centre)) <= half
+    mask.flags.writeable = False
+    angles.flags.writeable = False
     return mask, angles
 
 
