@@ -73,8 +73,10 @@ wound further while saturated. Its speed is ``speed_schedule``: ``"none"``,
 
 Both laws keep ``line``: the wall beside the car (a line fitted to the followed
 boundary's points from ``side_window`` behind to ``side_ahead`` ahead of the rear axle for
-pursuit, never a wall ahead, nor one the car is not alongside (``alongside``); the sweep's
-line for the report), which the safety controller uses to tell the followed wall from an
+pursuit, never a wall ahead, nor one the car is not alongside (``alongside``); or, where
+``road.beside_pieces`` takes the wall the car is level with measured along the wall as a
+route the car can drive (``drivable``), that wall's level points; the sweep's line for the
+report), which the safety controller uses to tell the followed wall from an
 obstacle.
 
 No estimate (too few points, or no goal on any circle): ``update`` returns ``None`` and
@@ -92,6 +94,7 @@ from control.arc import arc_move
 from control.messages import Drive, FloatArray, LaserScan
 from control.road import (
     Boundary,
+    Drivable,
     RoadParams,
     Route,
     arc_curvature,
@@ -313,6 +316,18 @@ def fitting_approach(
     return lo
 
 
+def drivable(error: float, speed: float, delay: float, free: float, p: FollowerParams) -> bool:
+    """Whether a wall whose set line is ``error`` m off and free for ``free`` m ahead
+    (``path_length``, and no farther than the wall runs) is a route the car can take: the
+    steepest approach it can level out of (``approach_angle``) with its level-out
+    (``approach_length``), then the delay's run and a turn on ``level_radius`` (the wall
+    ahead, or the next wall taking over where this one ends), fit in ``free``. A short
+    face whose offset path needs turns tighter than the car's reach is not a route."""
+    theta = approach_angle(error, speed, delay, p)
+    turn = max(speed, 0.0) * max(delay, 0.0) + level_radius(speed, p) + ON_LINE
+    return approach_length(theta, error, speed, delay, p) + turn <= free
+
+
 def alongside(line: WallLine, p: FollowerParams) -> bool:
     """Whether the car is alongside ``line``: the wall's nearest point (the foot of the
     perpendicular from the rear axle) is no more than ``beside_deg`` behind the followed
@@ -386,10 +401,13 @@ class WallFollower:
             view_range=p.lookahead_max + p.distance + 1.0,
             beside_back=p.side_window,
             beside_ahead=p.side_ahead,
+            beside_deg=p.beside_deg,
         )
         self.fit_params = FitParams(method=p.fit)
         self._rng = np.random.default_rng(p.ransac_seed)
         self.line: WallLine | None = None
+        # ``line`` was chosen as the wall the car is level with (``road.beside_pieces``).
+        self._level_route = False
         #: The last kept points (sector points for the report law, the followed boundary
         #: for pursuit), for visualisation.
         self.points: SectorPoints | Boundary | None = None
@@ -446,7 +464,10 @@ class WallFollower:
         p = self.params
         # Beside, not ahead: a wall ahead must never read as the followed wall (safety
         # ignores points near this line).
-        beside = (b.x >= -p.side_window) & (b.x <= p.side_ahead) & (p.sigma * b.y > 0.05)
+        if b.beside is not None:
+            beside = b.beside  # the wall level with the car, chosen as drivable (road)
+        else:
+            beside = (b.x >= -p.side_window) & (b.x <= p.side_ahead) & (p.sigma * b.y > 0.05)
         if int(np.count_nonzero(beside)) < max(p.min_points, 2):
             return None
         return fit_wall(
@@ -470,6 +491,27 @@ class WallFollower:
         ny = -s * last.nx + c * last.ny
         return nx, ny, last.distance - (last.nx * dx + last.ny * dy)
 
+    def _drivable(self, scan: LaserScan) -> Drivable:
+        """``road.Drivable`` for this scan: ``drivable`` at the last command's speed and
+        the loop's delay, against every return of the scan."""
+        p = self.params
+        v = self.last_drive.speed if self.last_drive is not None else p.speed
+        prev = self._scan_stamp
+        period = 0.1 if prev is None else min(max(scan.stamp - prev, 0.0), p.max_gap)
+        delay = period + p.data_age
+        rs = np.asarray(scan.ranges, dtype=np.float64)
+        th = scan.angle_min + scan.angle_increment * np.arange(rs.size, dtype=np.float64)
+        with np.errstate(invalid="ignore"):
+            seen = np.isfinite(rs) & (rs > 0.0)
+        xs, ys = rs[seen] * np.cos(th[seen]), rs[seen] * np.sin(th[seen])
+
+        def check(nx: float, ny: float, c: float, extent: float) -> bool:
+            line = WallLine(0.0, 0.0, c, nx, ny, 0, 0, 0.0)
+            free = min(path_length(xs, ys, line, p), extent)
+            return drivable(c - p.distance, v, delay, free, p)
+
+        return check
+
     def _arc_clear(self, b: Boundary, target: tuple[float, float]) -> bool:
         """Whether the arc from the car to ``target`` keeps ``clearance`` from every return."""
         kappa = arc_curvature(*target)
@@ -483,7 +525,16 @@ class WallFollower:
         # The wall followed a scan ago stays the followed wall while it is beside the car
         # (``road.followed_pieces``): the route, once chosen, is not chosen again per scan.
         route = self._route(scan.stamp)
-        b = boundary(scan, self.filter.lo, self.filter.hi, self.road, self.filter.params, route)
+        b = boundary(
+            scan,
+            self.filter.lo,
+            self.filter.hi,
+            self.road,
+            self.filter.params,
+            route,
+            self._drivable(scan),
+            self._level_route,
+        )
         self.points = b
         self.bridged += b.bridged
         if b.ax.size < max(p.min_points, 2):
@@ -501,6 +552,7 @@ class WallFollower:
             self.line = None
         elif line is not None:
             self.line = line
+            self._level_route = b.beside is not None
             self.error = line.error(p.distance)
         elif recent is not None and 0.0 <= scan.stamp - recent.stamp <= p.max_gap:
             # The wall beside was there a moment ago and this scan shows none of it: nearer

@@ -28,7 +28,8 @@ lie along them), less:
 - the points beyond ``view_range`` (the farthest radius asked about, plus ``distance``,
   is all the goal can be near);
 - past the wall beside the car (the one followed a scan ago while it is still beside: the
-  route chosen is kept), what is seen beyond its end (``followed_pieces``): after
+  route chosen is kept; the wall level with the car instead, where it is a route the car
+  can drive: ``beside_pieces``), what is seen beyond its end (``followed_pieces``): after
   a step deeper than ``bridge_depth``, or where the wall leaves the view, the chain is the
   far wall of the way on (round a corner, across a T-junction), which only counts for
   ``clearance``.
@@ -57,6 +58,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -73,6 +75,7 @@ from control.scan_filter import (
 from control.wall_fit import WallLine
 
 _EMPTY = np.zeros(0, dtype=np.float64)
+_EMPTY_MASK = np.zeros(0, dtype=bool)
 
 
 @dataclass(frozen=True)
@@ -94,6 +97,10 @@ class RoadParams:
     beside_back: float = 1.5  # m; the wall beside the car: points from this far behind ...
     beside_ahead: float = 0.5  # m; ... to this far ahead of the rear axle
     route_tolerance: float = 0.3  # m; a piece this near the wall followed a scan ago is it
+    # The wall beside: the car heads at most ``beside_deg`` away from it and at most
+    # ``toward_deg`` at it (the steepest approach, 60 deg, and a margin).
+    beside_deg: float = 60.0
+    toward_deg: float = 75.0
 
     @property
     def sigma(self) -> float:
@@ -108,7 +115,8 @@ class Boundary:
     ``x, y``: the followed boundary (robot frame, sweep order, gaps bridged); ``ax, ay``:
     every kept return of the sector but free-standing objects' (for ``clearance``);
     ``angles, ranges``: the sector's bins (``inf`` for no return, and for objects) for the
-    visibility test; ``bridged``: gaps closed.
+    visibility test; ``bridged``: gaps closed; ``beside``: which of ``x, y`` are the wall
+    beside the car (``followed_pieces``).
     """
 
     x: FloatArray
@@ -121,6 +129,10 @@ class Boundary:
     stamp: float
     lo: float = -math.pi  # the sector the boundary comes from (rad): goals lie within it
     hi: float = math.pi
+    #: Over ``x, y``: the points the wall beside's line is fitted to, where it was chosen
+    #: as the wall the car is level with (``beside_pieces``); ``None``: the car frame's
+    #: window (and a boundary built by hand).
+    beside: BoolArray | None = None
 
     @property
     def n(self) -> int:
@@ -358,6 +370,60 @@ def _bridge(
     )
 
 
+LEVEL_SPAN = 0.15  # m; the wall's direction at a point: the chord this far either side
+
+
+def level_with(
+    x: FloatArray,
+    y: FloatArray,
+    piece: np.ndarray,
+    sigma: float,
+    back: float,
+    ahead: float,
+    away_deg: float,
+    toward_deg: float,
+) -> tuple[BoolArray, FloatArray]:
+    """The chain's points the car is level with, measured along the wall: on the followed
+    side of the car, and from ``back`` behind to ``ahead`` ahead of the foot of the
+    perpendicular from the rear axle to the wall's direction there.
+
+    The wall's direction at a point is its piece's chord ``LEVEL_SPAN`` either side,
+    pointed the way the car drives it (the wall on the followed side). Parallel to a
+    straight wall this is the car frame's window ``-back <= x <= ahead``; headed at or
+    away from a wall it is still the part of that wall level with the car, whatever the
+    heading (the wall beside is chosen from where the car is, not where it points), as
+    long as the car heads at most ``away_deg`` away from the wall there and ``toward_deg``
+    at it. Also returns each point's distance from the car to the wall's direction there.
+    """
+    n = x.size
+    if n == 0:
+        return np.zeros(0, dtype=bool), np.zeros(0, dtype=np.float64)
+    run = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))])
+    idx = np.arange(n)
+    first = np.searchsorted(piece, piece, side="left")
+    last = np.searchsorted(piece, piece, side="right") - 1
+    a = np.maximum(np.searchsorted(run, run - LEVEL_SPAN, side="left"), first)
+    b = np.minimum(np.searchsorted(run, run + LEVEL_SPAN, side="right") - 1, last)
+    a = np.where(a > idx, idx, a)
+    b = np.where(b < idx, idx, b)
+    ux, uy = x[b] - x[a], y[b] - y[a]
+    norm = np.hypot(ux, uy)
+    flat = norm < 0.02  # a lone point: the car frame's direction
+    ux = np.where(flat, 1.0, ux / np.where(flat, 1.0, norm))
+    uy = np.where(flat, 0.0, uy / np.where(flat, 1.0, norm))
+    # The way the car drives the wall: the wall on the followed side of that direction.
+    flip = sigma * (ux * y - uy * x) < 0.0
+    ux, uy = np.where(flip, -ux, ux), np.where(flip, -uy, uy)
+    along = ux * x + uy * y
+    # Headed away from a wall by more than ``away_deg`` the car leaves it behind; headed
+    # at one by more than ``toward_deg`` it is a wall ahead, to turn onto: neither is the
+    # wall beside.
+    heading = sigma * np.arctan2(uy, ux)  # > 0: away from the wall
+    runs = (heading <= math.radians(away_deg)) & (heading >= -math.radians(toward_deg))
+    out = (along >= -back) & (along <= ahead) & (sigma * y > 0.05) & runs
+    return out, np.abs(ux * y - uy * x)
+
+
 Route = tuple[float, float, float]
 """The wall followed a scan ago, moved into this scan's frame: ``nx x + ny y = c``."""
 
@@ -378,23 +444,119 @@ def followed_pieces(
     what is seen past the end of the followed wall (the far wall round a corner or across
     a T-junction) is the opposite wall of the way on, which only counts for
     ``clearance``. Without a wall beside the car every piece is followed.
+
+    (``beside_pieces`` also weighs the wall the car is level with; this is its car-frame
+    rule alone.)
+    """
+    return beside_pieces(x, y, cut, p, route)[0]
+
+
+Drivable = Callable[[float, float, float, float], bool]
+"""Whether the car can take a candidate wall as its route: ``drivable(nx, ny, c, extent)``
+for the wall's line ``nx x + ny y = c`` (robot frame, ``c > 0``, the normal toward the
+wall) that runs on (within ``ON_PIECE`` of its line) ``extent`` m ahead of the foot of the
+perpendicular from the rear axle. The follower owns the car's model (``follower.drivable``)."""
+
+ON_PIECE = 0.15  # m; a piece's point this near the piece's line is on it (roughness, fit)
+
+
+def piece_line(
+    x: FloatArray, y: FloatArray, fit: BoolArray, piece: BoolArray, sigma: float
+) -> tuple[float, float, float, float] | None:
+    """The line through the points ``fit`` (total least squares) as ``(nx, ny, c, extent)``
+    (``Drivable``'s arguments): ``extent`` how far ahead of the car's foot on it, the way
+    the car drives it (the wall on the followed side), the points ``piece`` stay on it.
+    ``None`` for fewer than 3 points or a line through the car."""
+    if int(np.count_nonzero(fit)) < 3:
+        return None
+    px, py = x[fit], y[fit]
+    mx, my = float(px.mean()), float(py.mean())
+    dx, dy = px - mx, py - my
+    sxx, syy, sxy = float(dx @ dx), float(dy @ dy), float(dx @ dy)
+    phi = 0.5 * math.atan2(2.0 * sxy, sxx - syy)  # the principal direction
+    nx, ny = -math.sin(phi), math.cos(phi)
+    c = nx * mx + ny * my
+    if c < 0.0:
+        nx, ny, c = -nx, -ny, -c
+    if c < 1e-3:
+        return None
+    tx, ty = sigma * ny, -sigma * nx  # along the wall, the wall on the followed side
+    on = piece & (np.abs(nx * x + ny * y - c) <= ON_PIECE)
+    extent = float((tx * x[on] + ty * y[on]).max()) if bool(np.any(on)) else -math.inf
+    return nx, ny, c, extent
+
+
+def beside_pieces(
+    x: FloatArray,
+    y: FloatArray,
+    cut: BoolArray,
+    p: RoadParams,
+    route: Route | None = None,
+    drivable: Drivable | None = None,
+    level_route: bool = False,
+) -> tuple[BoolArray, BoolArray | None]:
+    """``followed_pieces``, choosing the wall beside by whether the car can drive it, and
+    the points the wall beside's line is to be fitted to (``None``: the car frame's
+    window, ``-beside_back <= x <= beside_ahead`` on the followed side).
+
+    Two walls can claim to be beside the car: the piece holding most of the car frame's
+    window (``followed_pieces``' rule), and the piece holding most of the points the car
+    is level with measured along the wall (``level_with``; headed at a wall, its nearest
+    point can lie ahead of the window while the window holds only a wall behind). The
+    route already followed is kept: by the window's rule, or (``level_route``: it was
+    chosen as the wall level with the car) while the level points hold it. Otherwise the
+    level-with wall is taken when it differs and ``drivable`` says the car can take it
+    and the window's cannot, or both can and it is the nearer (a short block face whose
+    offset path does not fit the car's turns is not a route; a long face is). Without
+    ``drivable`` the window's rule alone.
     """
     n = x.size
     keep = np.ones(n, dtype=bool)
-    if n == 0 or not np.any(cut):
-        return keep
-    piece = np.concatenate([[0], np.cumsum(cut[:-1])])
+    if n == 0:
+        return keep, None
+    piece = np.concatenate([[0], np.cumsum(cut[:-1])]) if n > 1 else np.zeros(1, dtype=np.int64)
+    pieces = int(piece[-1]) + 1
     window = (x >= -p.beside_back) & (x <= p.beside_ahead) & (p.sigma * y > 0.05)
-    counts = np.bincount(piece[window], minlength=int(piece[-1]) + 1)
-    if counts.size == 0 or int(counts.max()) < 3:
-        return keep
-    beside = int(np.argmax(counts))
+    counts = np.bincount(piece[window], minlength=pieces)
+    beside = int(np.argmax(counts)) if int(counts.max()) >= 3 else None
+    level: BoolArray | None = None
+    lv, across = _EMPTY_MASK, _EMPTY
+    if drivable is not None:
+        lv, across = level_with(
+            x, y, piece, p.sigma, p.beside_back, p.beside_ahead, p.beside_deg, p.toward_deg
+        )
+    chosen: int | None = None  # the wall level with the car, taken as the route
+    held = False
     if route is not None:
         nx, ny, c = route
-        held = window & (np.abs(nx * x + ny * y - c) <= p.route_tolerance)
-        still = np.bincount(piece[held], minlength=counts.size)
+        near_route = np.abs(nx * x + ny * y - c) <= p.route_tolerance
+        # The route is held by the rule that chose it: its line runs on past its piece,
+        # where it can cross another wall (a corner) in the other rule's points.
+        pts = lv if (level_route and drivable is not None) else window
+        still = np.bincount(piece[pts & near_route], minlength=pieces)
         if int(still.max()) >= 3:
-            beside = int(np.argmax(still))
+            held = True
+            if pts is window:
+                beside = int(np.argmax(still))
+            else:
+                chosen = int(np.argmax(still))
+    if drivable is not None and not held:
+        lcounts = np.bincount(piece[lv], minlength=pieces)
+        cand = int(np.argmax(lcounts)) if int(lcounts.max()) >= 3 else None
+        if cand is not None and cand != beside:
+            mine = _nearest(lv & (piece == cand), across, p)
+            ln = piece_line(x, y, mine, piece == cand, p.sigma)
+            if ln is not None and drivable(*ln):
+                wn = None
+                if beside is not None:
+                    wn = piece_line(x, y, window & (piece == beside), piece == beside, p.sigma)
+                if wn is None or not drivable(*wn) or ln[2] < wn[2]:
+                    chosen = cand
+    if chosen is not None:
+        beside = chosen
+        level = _nearest(lv & (piece == chosen), across, p)
+    if beside is None or not np.any(cut):
+        return keep, level
     for i in (int(k) for k in np.flatnonzero(cut[:-1])):
         if piece[i] < beside:
             continue
@@ -412,7 +574,17 @@ def followed_pieces(
                     continue  # the same wall, set back (or jutting out)
         keep[i + 1 :] = False
         break
-    return keep
+    return keep, level
+
+
+def _nearest(level: BoolArray, across: FloatArray, p: RoadParams) -> BoolArray:
+    """Of the points ``level`` with the car, the nearest wall's (``across``: the car's
+    distance to the wall's direction at each): a wall ahead joined to the wall beside can
+    be level with the car too, farther off."""
+    if not np.any(level):
+        return level
+    out: BoolArray = level & (across <= float(across[level].min()) + p.route_tolerance)
+    return out
 
 
 def boundary(
@@ -422,9 +594,12 @@ def boundary(
     p: RoadParams,
     fp: FilterParams,
     route: Route | None = None,
+    drivable: Drivable | None = None,
+    level_route: bool = False,
 ) -> Boundary:
     """The followed boundary and the sector's returns of ``scan`` (module doc); ``route``:
-    the wall followed a scan ago, in this scan's frame (``followed_pieces``)."""
+    the wall followed a scan ago, in this scan's frame, ``drivable`` and ``level_route``
+    the choice of the wall beside (``beside_pieces``)."""
     pts = extract_points(scan, lo, hi, fp)
     sigma = p.sigma
     # Sweep order: from behind the followed side toward the front and the other side.
@@ -448,10 +623,12 @@ def boundary(
     if not side.all():
         near, jump = near[side], None
     bx, by, cut, bridged = _bridge(x[near], y[near], r[near], th[near], p, jump)
-    wall = followed_pieces(bx, by, cut, p, route)
-    bx, by = bx[wall], by[wall]
+    wall, level = beside_pieces(bx, by, cut, p, route, drivable, level_route)
     # Distances only need the points a few cm apart (the bins are 4 mm apart at 1 m).
-    bx, by = _thin(bx, by, p.spacing)
+    thin = _thinned(bx[wall], by[wall], p.spacing)
+    bx, by = bx[wall][thin], by[wall][thin]
+    if level is not None:
+        level = level[wall][thin]
     ax, ay = _thin(x[solid], y[solid], p.spacing)
     # Every bin of the scan, for the visibility test, small holes closed.
     n = scan.ranges.size
@@ -472,7 +649,7 @@ def boundary(
     covered = getattr(scan, "covered", None)
     if covered is not None and np.shape(covered) == ranges.shape:
         ranges = np.where(np.asarray(covered, dtype=bool), ranges, 0.0)
-    return Boundary(bx, by, ax, ay, angles, ranges, bridged, float(scan.stamp), lo, hi)
+    return Boundary(bx, by, ax, ay, angles, ranges, bridged, float(scan.stamp), lo, hi, level)
 
 
 def close_holes(angles: FloatArray, ranges: FloatArray, bridge_length: float) -> FloatArray:
@@ -515,14 +692,20 @@ def close_holes(angles: FloatArray, ranges: FloatArray, bridge_length: float) ->
     return out
 
 
-def _thin(x: FloatArray, y: FloatArray, spacing: float) -> tuple[FloatArray, FloatArray]:
+def _thinned(x: FloatArray, y: FloatArray, spacing: float) -> BoolArray:
     """Every point that starts a new ``spacing`` of path along the chain (and the last)."""
     if x.size < 3 or spacing <= 0.0:
-        return x, y
+        return np.ones(x.size, dtype=bool)
     run = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))])
     cell = np.floor(run / spacing)
     keep = np.concatenate([[True], cell[1:] != cell[:-1]])
     keep[-1] = True
+    return keep
+
+
+def _thin(x: FloatArray, y: FloatArray, spacing: float) -> tuple[FloatArray, FloatArray]:
+    """``x, y`` at ``_thinned``'s points."""
+    keep = _thinned(x, y, spacing)
     return x[keep], y[keep]
 
 
@@ -537,10 +720,12 @@ def with_wall(b: Boundary, line: WallLine, x0: float, x1: float) -> Boundary:
     s0, s1 = sorted(((x0 - fx) / tx, (x1 - fx) / tx))
     s = np.arange(s0, s1, 0.05)
     px, py = fx + s * tx, fy + s * ty
+    beside = None if b.beside is None else np.concatenate([b.beside, np.ones(px.size, dtype=bool)])
     return dataclasses.replace(
         b,
         x=np.concatenate([b.x, px]),
         y=np.concatenate([b.y, py]),
+        beside=beside,
         ax=np.concatenate([b.ax, px]),
         ay=np.concatenate([b.ay, py]),
     )

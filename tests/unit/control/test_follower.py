@@ -14,6 +14,7 @@ from control.follower import (
     WallFollower,
     approach_angle,
     approach_length,
+    drivable,
     fitting_approach,
     level_radius,
     lookahead,
@@ -489,3 +490,80 @@ def test_a_wall_ahead_holds_the_approach_at_the_floor(side: str, s: float) -> No
     ahead = [wall(s * 2.5, x0=-10.0, x1=3.0), ((3.0, s * 2.5), (3.0, -s * 3.0))]
     f, _ = _pursue(side, ahead, approach_max_deg=60.0)
     assert f.plan is not None and f.plan.approach == pytest.approx(lo)
+
+
+def _seen_from(
+    pose: tuple[float, float, float], polylines: list[list[tuple[float, float]]]
+) -> list[Segment]:
+    """World polylines as segments in the frame of a car at ``pose`` (x, y, yaw)."""
+    x0, y0, yaw = pose
+    c, s = math.cos(yaw), math.sin(yaw)
+
+    def rel(px: float, py: float) -> tuple[float, float]:
+        dx, dy = px - x0, py - y0
+        return (c * dx + s * dy, -s * dx + c * dy)
+
+    return [(rel(*a), rel(*b)) for line in polylines for a, b in itertools.pairwise(line)]
+
+
+# A hairpin's corridor (``hairpin`` world): the car 1.5 m below a divider whose face runs
+# ``face`` m east of x = 0, headed 45 deg at it; 2.5 m behind on the followed side the box's
+# west end wall, headed 45 deg away from it. The car frame's window (1.5 m behind to 0.5 m
+# ahead) holds only the end wall: the face's nearest point is 0.7 m ahead.
+def _corridor(s: float, face: float) -> list[Segment]:
+    divider = [(0.0, -0.75), (face, -0.75), (face, 0.75), (0.0, 0.75), (0.0, -0.75)]
+    outer = [(-2.0, -2.75), (14.0, -2.75), (14.0, 2.75), (-2.0, 2.75), (-2.0, -2.75)]
+    mirror = [[(x, s * y) for x, y in pl] for pl in (divider, outer)]
+    return _seen_from((0.5, -s * 2.25, s * math.radians(45.0)), mirror)
+
+
+def _facing(line: WallLine, s: float) -> float:
+    """The angle (deg) of ``line``'s normal ahead of the followed side's perpendicular."""
+    return math.degrees(math.atan2(line.nx, s * line.ny))
+
+
+def test_a_route_is_drivable_when_its_approach_and_a_turn_fit_its_free_length() -> None:
+    p = FollowerParams(side="left", distance=0.5, speed=2.0)
+    tau = 0.085
+    theta = approach_angle(1.0, 2.0, tau, p)
+    need = approach_length(theta, 1.0, 2.0, tau, p) + 2.0 * tau + level_radius(2.0, p) + 0.15
+    assert drivable(1.0, 2.0, tau, need + 0.01, p)
+    assert not drivable(1.0, 2.0, tau, need - 0.01, p)
+    # A 1 m face, whatever the error, is shorter than the level-out and one turn at the
+    # servo's reach: not a route at 1 m/s either.
+    assert not drivable(0.2, 1.0, tau, 1.0, p)
+    assert drivable(1.0, 2.0, tau, math.inf, p)
+
+
+@pytest.mark.parametrize(("side", "s"), SIDES)
+def test_the_long_face_level_with_the_car_is_the_route(side: str, s: float) -> None:
+    # The 12 m face is level with the car (the foot of its perpendicular lies on it) and
+    # drivable, and nearer than the end wall: it is the wall beside.
+    f, _ = _pursue(side, _corridor(s, 12.0), distance=0.5, speed=2.0)
+    assert f.line is not None
+    assert f.line.distance == pytest.approx(1.5, abs=0.05)
+    assert _facing(f.line, s) == pytest.approx(45.0, abs=3.0)
+
+
+@pytest.mark.parametrize(("side", "s"), SIDES)
+def test_a_short_block_face_is_not_a_route(side: str, s: float) -> None:
+    # The same corridor with a 1 m block for the divider: its face is level with the car
+    # and nearer, but its offset path ends before the car could level out onto it and
+    # turn: the car frame's wall (the end wall, 2.5 m off, 45 deg behind) stays the route.
+    f, _ = _pursue(side, _corridor(s, 1.0), distance=0.5, speed=2.0)
+    assert f.line is not None
+    assert f.line.distance == pytest.approx(2.5, abs=0.05)
+    assert _facing(f.line, s) == pytest.approx(-45.0, abs=3.0)
+
+
+@pytest.mark.parametrize(("side", "s"), SIDES)
+def test_the_level_route_is_kept_by_the_rule_that_chose_it(side: str, s: float) -> None:
+    # A scan later (the car still), the face's line extended west meets the end wall
+    # inside the car frame's window: the window's points near that line are the end
+    # wall's. The route chosen as level with the car is held by the level points: the face.
+    segs = _corridor(s, 12.0)
+    f, _ = _pursue(side, segs, distance=0.5, speed=2.0)
+    f.last_drive = Drive(speed=0.0, steering=0.0)
+    for k in (1, 2):
+        assert f.update(make_scan(segs, stamp=0.05 * k, noise=0.005, range_min=0.05)) is not None
+        assert f.line is not None and f.line.distance == pytest.approx(1.5, abs=0.05)
