@@ -190,6 +190,7 @@ async def test_vesc_silent(tmp_path: Path) -> None:
 
         with capture_logs() as logs:
             rt.stack.safety.update = spy  # type: ignore[method-assign,assignment]
+            timeouts = vesc.counters.reply_timeouts
             r.core.mute = True
             muted = anyio.current_time()
             stale_after = r.cfg.vesc.telemetry_stale
@@ -198,7 +199,10 @@ async def test_vesc_silent(tmp_path: Path) -> None:
             await wait_for(lambda: len(seen) >= n + 5, 5.0)
             # Telemetry is stale (marked, counted, logged) and safety judges the speed the
             # runtime last sent.
-            await wait_for(lambda: vesc.counters.reply_timeouts >= 5, 5.0)
+            # Consecutive misses, not the running total: on a loaded machine a reply can
+            # miss its timeout before the mute, and the total then runs ahead of the streak.
+            await wait_for(lambda: vesc.missed_replies >= vesc.silent_after, 5.0, "silent")
+            assert vesc.counters.reply_timeouts - timeouts >= vesc.silent_after
             recent = seen[n:]
             assert all(not fresh for fresh, _v, _c in recent)
             assert all(v == cmd for _f, v, cmd in recent)
