@@ -296,6 +296,12 @@ def path_length(xs: FloatArray, ys: FloatArray, line: WallLine, p: FollowerParam
     return max(float(first.min()), 0.0)
 
 
+def turn_length(speed: float, delay: float, p: FollowerParams) -> float:
+    """The set line (m) a wall ahead takes from the car once it is on the line: the delay's
+    run, then a turn on ``level_radius``, with ``ON_LINE`` to spare."""
+    return max(speed, 0.0) * max(delay, 0.0) + level_radius(speed, p) + ON_LINE
+
+
 def fitting_approach(
     error: float, speed: float, delay: float, free: float, p: FollowerParams
 ) -> float:
@@ -307,7 +313,7 @@ def fitting_approach(
     steep = approach_angle(error, speed, delay, p)
     if steep <= lo or math.isinf(free):
         return steep
-    turn = max(speed, 0.0) * max(delay, 0.0) + level_radius(speed, p) + ON_LINE
+    turn = turn_length(speed, delay, p)
     steps = max(math.ceil(math.degrees(steep - lo)), 1)
     for k in range(steps + 1):
         theta = steep - (steep - lo) * k / steps
@@ -324,7 +330,7 @@ def drivable(error: float, speed: float, delay: float, free: float, p: FollowerP
     ahead, or the next wall taking over where this one ends), fit in ``free``. A short
     face whose offset path needs turns tighter than the car's reach is not a route."""
     theta = approach_angle(error, speed, delay, p)
-    turn = max(speed, 0.0) * max(delay, 0.0) + level_radius(speed, p) + ON_LINE
+    turn = turn_length(speed, delay, p)
     return approach_length(theta, error, speed, delay, p) + turn <= free
 
 
@@ -491,23 +497,22 @@ class WallFollower:
         ny = -s * last.nx + c * last.ny
         return nx, ny, last.distance - (last.nx * dx + last.ny * dy)
 
-    def _drivable(self, scan: LaserScan) -> Drivable:
+    def _drivable(self, scan: LaserScan, delay: float) -> Drivable:
         """``road.Drivable`` for this scan: ``drivable`` at the last command's speed and
-        the loop's delay, against every return of the scan."""
+        the loop's ``delay``, against every return of the scan."""
         p = self.params
         v = self.last_drive.speed if self.last_drive is not None else p.speed
-        prev = self._scan_stamp
-        period = 0.1 if prev is None else min(max(scan.stamp - prev, 0.0), p.max_gap)
-        delay = period + p.data_age
-        rs = np.asarray(scan.ranges, dtype=np.float64)
-        th = scan.angle_min + scan.angle_increment * np.arange(rs.size, dtype=np.float64)
-        with np.errstate(invalid="ignore"):
-            seen = np.isfinite(rs) & (rs > 0.0)
-        xs, ys = rs[seen] * np.cos(th[seen]), rs[seen] * np.sin(th[seen])
+        points: list[FloatArray] = []  # the scan's returns, built on the first check only
 
         def check(nx: float, ny: float, c: float, extent: float) -> bool:
+            if not points:
+                rs = np.asarray(scan.ranges, dtype=np.float64)
+                th = scan.angle_min + scan.angle_increment * np.arange(rs.size, dtype=np.float64)
+                with np.errstate(invalid="ignore"):
+                    seen = np.isfinite(rs) & (rs > 0.0)
+                points.extend((rs[seen] * np.cos(th[seen]), rs[seen] * np.sin(th[seen])))
             line = WallLine(0.0, 0.0, c, nx, ny, 0, 0, 0.0)
-            free = min(path_length(xs, ys, line, p), extent)
+            free = min(path_length(points[0], points[1], line, p), extent)
             return drivable(c - p.distance, v, delay, free, p)
 
         return check
@@ -525,6 +530,11 @@ class WallFollower:
         # The wall followed a scan ago stays the followed wall while it is beside the car
         # (``road.followed_pieces``): the route, once chosen, is not chosen again per scan.
         route = self._route(scan.stamp)
+        # The loop's delay: the scan period (measured between scans; the slowest normal
+        # scan, 10 Hz, before there are two) plus the data's age.
+        prev = self._scan_stamp
+        period = 0.1 if prev is None else min(max(scan.stamp - prev, 0.0), p.max_gap)
+        delay = period + p.data_age
         b = boundary(
             scan,
             self.filter.lo,
@@ -532,7 +542,7 @@ class WallFollower:
             self.road,
             self.filter.params,
             route,
-            self._drivable(scan),
+            self._drivable(scan, delay),
             self._level_route,
         )
         self.points = b
@@ -563,10 +573,7 @@ class WallFollower:
             reach = p.side_ahead + 1.0
         v_ref = self.last_drive.speed if self.last_drive is not None else p.speed
         la = lookahead(max(v_ref, min(p.min_speed, p.speed)), p)
-        # The loop's delay: the scan period (measured between scans; the slowest normal
-        # scan, 10 Hz, before there are two) plus the data's age.
-        prev, self._scan_stamp = self._scan_stamp, scan.stamp
-        period = 0.1 if prev is None else min(max(scan.stamp - prev, 0.0), p.max_gap)
+        self._scan_stamp = scan.stamp  # a scan with no estimate (above) keeps the last one's
         # Far off the line, a goal on a circle of radius L would be nearly abeam: the car
         # would head at the wall. No circle shorter than ``|e| / sin(theta)`` is asked, with
         # ``theta`` the steepest approach the car can level out of (``approach_angle``;
@@ -584,7 +591,7 @@ class WallFollower:
                 seen = np.isfinite(b.ranges) & (b.ranges > 0.0)
                 rs, th = b.ranges[seen], b.angles[seen]
                 free = path_length(rs * np.cos(th), rs * np.sin(th), line, p)
-                steep = fitting_approach(err, v_ref, period + p.data_age, free, p)
+                steep = fitting_approach(err, v_ref, delay, free, p)
                 # A steeper approach needs the line to approach: the wall beside must go
                 # on ahead to where that approach meets the set line (not round an
                 # outside corner, where the wall ends and the error is not an offset).
